@@ -1,0 +1,1 @@
+"""MJX bimanual mobile-manipulation tasks (BiGym analogues). ``envs.make(name, **options)``."""
