@@ -1,0 +1,178 @@
+"""The AC3 agent: networks, parameter/optimiser state, one gradient update, acting.
+
+``Agent`` is a small static object (modules, optimisers, config) whose methods are pure functions
+of pytrees; it is closed over by the jitted iteration in ``train.py``. All learnable state lives in
+``AgentState`` (a frozen pytree).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from ac3_jax import losses, networks
+from ac3_jax.config import AgentConfig, NetworkConfig
+
+Obs = dict[str, jax.Array]
+
+
+@struct.dataclass
+class ObsNorm:
+    """Fixed per-key normalisation of float vector observations (from demo statistics)."""
+
+    mean: dict[str, jax.Array]
+    std: dict[str, jax.Array]
+
+    def __call__(self, obs: Obs) -> Obs:
+        out = dict(obs)
+        for k in self.mean:
+            out[k] = (obs[k].astype(jnp.float32) - self.mean[k]) / self.std[k]
+        return out
+
+
+def obs_norm_from_demos(obs: Obs, valid: jax.Array, keys: tuple[str, ...]) -> ObsNorm:
+    """obs: dict [M, d] of demo states, valid: bool [M]. std floored at 1e-2 (constant features)."""
+    w = valid.astype(jnp.float32)[:, None]
+    mean, std = {}, {}
+    for k in keys:
+        x = obs[k].astype(jnp.float32)
+        mu = (x * w).sum(0) / w.sum()
+        var = (((x - mu) ** 2) * w).sum(0) / w.sum()
+        mean[k], std[k] = mu, jnp.maximum(jnp.sqrt(var), 1e-2)
+    return ObsNorm(mean=mean, std=std)
+
+
+@struct.dataclass
+class AgentState:
+    actor: Any
+    critic: Any
+    critic_target: Any
+    actor_opt: Any
+    critic_opt: Any
+    updates: jax.Array  # int32 []
+
+
+class Agent:
+    def __init__(
+        self,
+        action_size: int,
+        obs_kind: str,
+        state_keys: tuple[str, ...],
+        agent_cfg: AgentConfig,
+        net_cfg: NetworkConfig,
+        use_critic: bool = True,
+    ):
+        self.cfg = agent_cfg
+        self.net_cfg = net_cfg
+        self.action_size = action_size
+        self.use_critic = use_critic
+        C, H = agent_cfg.chunk_len, net_cfg.hidden
+
+        def enc():
+            return networks.make_encoder(obs_kind, H, net_cfg.feature_dim, state_keys)
+
+        self.actor_net = networks.ChunkActor(enc(), action_size, C, H, net_cfg.gru)
+        self.critic_net = networks.TwinCritic(
+            lambda: networks.ChunkCritic(enc(), C, H, net_cfg.gru)
+        )
+        self.goal_net = networks.GoalNet(enc(), net_cfg.goal_dim)
+
+        def opt(lr):
+            parts = [optax.clip_by_global_norm(agent_cfg.max_grad_norm)] if agent_cfg.max_grad_norm > 0 else []
+            return optax.chain(*parts, optax.adamw(lr, weight_decay=agent_cfg.weight_decay))
+
+        self.actor_tx = opt(agent_cfg.actor_lr)
+        self.critic_tx = opt(agent_cfg.critic_lr)
+        self._critic_loss = losses.make_critic_loss(self.actor_apply, self.critic_apply, agent_cfg)
+        self._actor_loss = losses.make_actor_loss(
+            self.actor_apply, self.critic_apply if use_critic else None, agent_cfg,
+            lambda_q=None if use_critic else 0.0,
+        )
+
+    # ---- apply functions (obs already normalised) -------------------------------------------
+    def actor_apply(self, params, obs: Obs) -> jax.Array:
+        return self.actor_net.apply({"params": params}, obs)
+
+    def critic_apply(self, params, obs: Obs, actions: jax.Array) -> jax.Array:
+        return self.critic_net.apply({"params": params}, obs, actions)
+
+    # ---- state -------------------------------------------------------------------------------
+    def init(self, key: jax.Array, example_obs: Obs) -> AgentState:
+        k_a, k_c = jax.random.split(key)
+        actor = self.actor_net.init(k_a, example_obs)["params"]
+        dummy = jnp.zeros((1, self.cfg.chunk_len, self.action_size), jnp.float32)
+        if self.use_critic:
+            critic = self.critic_net.init(k_c, example_obs, dummy)["params"]
+        else:
+            critic = {}
+        return AgentState(
+            actor=actor,
+            critic=critic,
+            critic_target=jax.tree.map(jnp.copy, critic),
+            actor_opt=self.actor_tx.init(actor),
+            critic_opt=self.critic_tx.init(critic) if self.use_critic else (),
+            updates=jnp.zeros((), jnp.int32),
+        )
+
+    # ---- one update --------------------------------------------------------------------------
+    def update(self, state: AgentState, batch, key: jax.Array) -> tuple[AgentState, dict]:
+        """Critic step (n-step TD), then actor step against the updated critic, then the soft
+        target update. ``batch`` has normalised observations."""
+        metrics = {}
+        critic, critic_opt, target = state.critic, state.critic_opt, state.critic_target
+        if self.use_critic:
+            (_, m_c), g_c = jax.value_and_grad(self._critic_loss, has_aux=True)(
+                critic, target, state.actor, batch, key
+            )
+            upd, critic_opt = self.critic_tx.update(g_c, critic_opt, critic)
+            critic = optax.apply_updates(critic, upd)
+            metrics.update(m_c)
+            metrics["critic/grad_norm"] = optax.global_norm(g_c)
+        (_, m_a), g_a = jax.value_and_grad(self._actor_loss, has_aux=True)(
+            state.actor, critic, batch
+        )
+        upd, actor_opt = self.actor_tx.update(g_a, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, upd)
+        metrics.update(m_a)
+        metrics["actor/grad_norm"] = optax.global_norm(g_a)
+        if self.use_critic:
+            target = optax.incremental_update(critic, target, self.cfg.tau)
+        new = state.replace(
+            actor=actor, critic=critic, critic_target=target, actor_opt=actor_opt,
+            critic_opt=critic_opt, updates=state.updates + 1,
+        )
+        return new, metrics
+
+    # ---- acting --------------------------------------------------------------------------------
+    def act(self, params, obs: Obs, key: jax.Array, explore: bool) -> jax.Array:
+        """Chunk [B, C, A] for normalised obs; exploration adds clip(N(0, σ), −c, c) to the chunk."""
+        chunk = self.actor_apply(params, obs)
+        if explore:
+            noise = jnp.clip(
+                self.cfg.explore_noise * jax.random.normal(key, chunk.shape),
+                -self.cfg.explore_noise_clip,
+                self.cfg.explore_noise_clip,
+            )
+            chunk = jnp.clip(chunk + noise, -1.0, 1.0)
+        return chunk
+
+    def q_diagnostics(self, state: AgentState, batch) -> dict:
+        """Gradient of min-Q at the executed chunk w.r.t. its actions, split into the chunk head
+        (first n actions, which enter the n-step target) and tail; plus Q at π(s)."""
+        n = self.cfg.nstep
+
+        def q_of(actions):
+            # Samples are independent, so the gradient of the sum is each sample's own gradient.
+            return self.critic_apply(state.critic, batch.obs, actions).min(0).sum()
+
+        g = jax.grad(q_of)(batch.actions)  # [N, C, A] per-sample dQ/dA
+        per = jnp.sqrt((g**2).sum(-1))  # [N, C]
+        w = batch.valid.astype(jnp.float32)
+        denom = jnp.maximum(w.sum(), 1.0)
+        head = (per[:, :n].mean(1) * w).sum() / denom
+        tail = (per[:, n:].mean(1) * w).sum() / denom if n < per.shape[1] else jnp.zeros(())
+        return {"q/grad_head": head, "q/grad_tail": tail}

@@ -1,0 +1,51 @@
+"""Vectorised evaluation: N episodes in parallel, deterministic actor (no exploration noise), the
+same chunk execution as training (temporal ensemble or open loop), task reward only.
+
+Each env runs until its first episode ends; the rollout is one ``lax.scan`` of max_steps + 1
+steps inside one jit. Returns success rate, mean episode length and mean return.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from ac3_jax import ensemble
+
+
+def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_len: int
+                   ) -> Callable[[Any, Any, jax.Array], dict]:
+    n = benv.num_envs
+    horizon = benv.env.max_episode_steps
+
+    def run(actor_params, obs_norm, key):
+        state = benv.reset(key)
+        ens = ensemble.init(n, chunk_len, benv.env.action_size)
+        finished = jnp.zeros((n,), bool)
+        success = jnp.zeros((n,), bool)
+        length = jnp.zeros((n,), jnp.int32)
+
+        def body(carry, _):
+            state, ens, finished, success, length = carry
+            chunk = agent.act(actor_params, obs_norm(state.obs), key, explore=False)
+            ens = ensemble.reset(ens, state.step == 0)
+            ens, action = ensemble.act(ens, chunk, execution, ensemble_weight)
+            state, ep = benv.step(state, action)
+            first = jnp.logical_and(ep.done, ~finished)
+            success = jnp.where(first, ep.success, success)
+            length = jnp.where(first, ep.length, length)
+            finished = jnp.logical_or(finished, ep.done)
+            return (state, ens, finished, success, length), None
+
+        (state, ens, finished, success, length), _ = jax.lax.scan(
+            body, (state, ens, finished, success, length), None, length=horizon
+        )
+        return {
+            "eval/success_rate": success.mean(),
+            "eval/episode_length": jnp.where(finished, length, horizon).mean(),
+            "eval/finished_frac": finished.mean(),
+        }
+
+    return jax.jit(run)

@@ -1,0 +1,94 @@
+"""Goal-network pre-training on the demos (triplet loss) and the frozen demo-latent bank.
+
+Paper: positives within ±5 steps of the query in the same demo; negatives ≥ 0.1·L steps away in
+the same demo or from other demos; 5 negatives per positive; the sampling is redrawn 5 times and
+each draw trained for 5 epochs (25 epochs), AdamW lr 1e-5, margin m = 0.5. Afterwards G is frozen
+and G(s_d) of every demo state is stored (the bank); online, d(s) = min_d ‖G(s) − G(s_d)‖².
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ac3_jax import losses, triplets
+from ac3_jax.config import RewardConfig
+
+Obs = dict[str, jax.Array]
+
+
+def gather_states(demo_obs: Obs, idx: jax.Array) -> Obs:
+    """demo_obs: dict [D, T, ...]; idx int32 [M, 2] of (demo, step) → dict [M, ...]."""
+    return {k: v[idx[:, 0], idx[:, 1]] for k, v in demo_obs.items()}
+
+
+def pretrain(
+    goal_apply: Callable[[Any, Obs], jax.Array],
+    params: Any,
+    demo_obs: Obs,
+    lengths: np.ndarray,
+    cfg: RewardConfig,
+    key: jax.Array,
+    normalize: Callable[[Obs], Obs] = lambda o: o,
+) -> tuple[Any, list[float]]:
+    """Trains G on triplets of demo states. ``demo_obs`` holds each demo's states 0..L (the
+    terminal one included); ``lengths`` [D] the number of actions L per demo.
+    Returns the trained params and the mean loss of each epoch."""
+    tx = optax.adamw(cfg.goal_lr)
+    opt_state = tx.init(params)
+    state_lengths = jnp.asarray(lengths, jnp.int32) + 1  # states per demo
+
+    def loss_fn(p, q, pos, neg):
+        z = goal_apply(p, normalize(q)), goal_apply(p, normalize(pos)), goal_apply(p, normalize(neg))
+        return losses.triplet_loss(*z, cfg.margin)
+
+    @jax.jit
+    def epoch(p, opt_state, trip, key):
+        q_idx, p_idx, n_idx = trip
+        m = q_idx.shape[0]
+        nb = max(m // cfg.goal_batch, 1)
+        bs = min(cfg.goal_batch, m)
+        perm = jax.random.permutation(key, m)[: nb * bs].reshape(nb, bs)
+
+        def body(carry, ix):
+            p, o = carry
+            l, g = jax.value_and_grad(loss_fn)(
+                p, gather_states(demo_obs, q_idx[ix]), gather_states(demo_obs, p_idx[ix]),
+                gather_states(demo_obs, n_idx[ix]),
+            )
+            u, o = tx.update(g, o, p)
+            return (optax.apply_updates(p, u), o), l
+
+        (p, opt_state), ls = jax.lax.scan(body, (p, opt_state), perm)
+        return p, opt_state, ls.mean()
+
+    history = []
+    for _ in range(cfg.goal_resamples):
+        key, k_trip = jax.random.split(key)
+        trip = triplets.sample_triplets(
+            k_trip, state_lengths, pos_window=cfg.pos_window, neg_gap_frac=cfg.neg_gap_frac,
+            negs_per_pos=cfg.negs_per_pos,
+        )
+        for _ in range(cfg.goal_epochs):
+            key, k_ep = jax.random.split(key)
+            params, opt_state, l = epoch(params, opt_state, trip, k_ep)
+            history.append(float(l))
+    return params, history
+
+
+def latent_bank(
+    goal_apply: Callable[[Any, Obs], jax.Array],
+    params: Any,
+    demo_obs: Obs,
+    lengths: np.ndarray,
+    normalize: Callable[[Obs], Obs] = lambda o: o,
+) -> jax.Array:
+    """G(s_d) for every demo state 0..L of every demo: f32 [Σ(L+1), goal_dim]."""
+    idx = np.concatenate(
+        [np.stack([np.full(l + 1, d), np.arange(l + 1)], 1) for d, l in enumerate(lengths)]
+    ).astype(np.int32)
+    return jax.jit(lambda p, o: goal_apply(p, normalize(o)))(params, gather_states(demo_obs, idx))

@@ -1,0 +1,92 @@
+"""Loss factories: pure functions of explicit arguments (params, batch, key).
+
+Each loss returns ``(loss, metrics)``; metrics are scalars with namespaced keys.
+Equations refer to PAPER.md (AC3): critic = intra-chunk n-step TD with twin-min targets and TD3
+smoothing; actor = success-masked λ_BC·BC + λ_Q·(−min Q); goal net = triplet loss.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from ac3_jax import targets
+from ac3_jax.config import AgentConfig
+
+ActorApply = Callable  # (params, obs) -> [N, C, A]
+CriticApply = Callable  # (params, obs, actions) -> [2, N]
+
+
+def _masked_mean(x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    m = mask.astype(jnp.float32)
+    count = m.sum()
+    return (x * m).sum() / jnp.maximum(count, 1.0), count
+
+
+def make_critic_loss(actor_apply: ActorApply, critic_apply: CriticApply, cfg: AgentConfig):
+    """L(φ) = Σ_i E[(Q_φi(s_t, A_t^exp) − y_t)²],
+    y_t = Σ_{k<n'} γ^k r'_{t+k} + γ^{n'}·[no termination]·min_i Q_φ'i(s_{t+n'}, π(s_{t+n'}) + ε)."""
+
+    def loss_fn(critic_params, target_params, actor_params, batch, key):
+        next_a = actor_apply(actor_params, batch.next_obs)
+        noise = jnp.clip(
+            cfg.target_noise * jax.random.normal(key, next_a.shape),
+            -cfg.target_noise_clip,
+            cfg.target_noise_clip,
+        )
+        next_a = jnp.clip(next_a + noise, -1.0, 1.0)
+        next_q = critic_apply(target_params, batch.next_obs, next_a).min(axis=0)  # [N]
+        rewards = targets.shaped_rewards(batch.rewards, batch.intrinsic, batch.terminated)
+        ret = targets.nstep_return(rewards, batch.mask, cfg.gamma)
+        disc = targets.bootstrap_discount(batch.n_eff, batch.bootstrap, cfg.gamma)
+        y = jax.lax.stop_gradient(targets.td_target(ret, disc, next_q))
+        q = critic_apply(critic_params, batch.obs, batch.actions)  # [2, N]
+        td = q - y[None]
+        loss, _ = _masked_mean((td**2).sum(0), batch.valid)
+        metrics = {
+            "critic/loss": loss,
+            "critic/q_mean": _masked_mean(q.mean(0), batch.valid)[0],
+            "critic/target_q_mean": _masked_mean(y, batch.valid)[0],
+            "critic/target_q_max": jnp.where(batch.valid, y, -jnp.inf).max(),
+            "critic/td_abs": _masked_mean(jnp.abs(td).mean(0), batch.valid)[0],
+        }
+        return loss, metrics
+
+    return loss_fn
+
+
+def make_actor_loss(actor_apply: ActorApply, critic_apply: CriticApply | None, cfg: AgentConfig,
+                    lambda_q: float | None = None):
+    """L(θ) = λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·min_i Q_φi(s, π(s)).
+
+    m = success flag ∧ valid (or valid alone when ``cfg.actor_on_all``). With B_succ = 0 the loss
+    and its gradient are exactly zero (the sums are divided by max(B_succ, 1)).
+    ``critic_apply=None`` (chunk-wise BC) drops the Q term."""
+    lam_q = cfg.lambda_q if lambda_q is None else lambda_q
+
+    def loss_fn(actor_params, critic_params, batch):
+        pred = actor_apply(actor_params, batch.obs)  # [N, C, A]
+        sq = (pred - batch.actions) ** 2
+        bc = sq.sum((1, 2)) if cfg.bc_reduction == "sum" else sq.mean((1, 2))
+        mask = batch.valid if cfg.actor_on_all else jnp.logical_and(batch.valid, batch.success)
+        bc_loss, count = _masked_mean(bc, mask)
+        loss = cfg.lambda_bc * bc_loss
+        metrics = {"actor/bc_loss": bc_loss, "actor/b_succ": count}
+        if critic_apply is not None and lam_q > 0:
+            q = critic_apply(critic_params, batch.obs, pred).min(axis=0)
+            q_loss, _ = _masked_mean(-q, mask)
+            loss = loss + lam_q * q_loss
+            metrics["actor/q_pi"] = -q_loss
+        metrics["actor/loss"] = loss
+        return loss, metrics
+
+    return loss_fn
+
+
+def triplet_loss(anchor: jax.Array, pos: jax.Array, neg: jax.Array, margin: float) -> jax.Array:
+    """mean max(‖G(s_q) − G(s_p)‖² − ‖G(s_q) − G(s_n)‖² + m, 0). Inputs [M, D]."""
+    d_pos = ((anchor - pos) ** 2).sum(-1)
+    d_neg = ((anchor - neg) ** 2).sum(-1)
+    return jnp.maximum(d_pos - d_neg + margin, 0.0).mean()

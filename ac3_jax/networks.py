@@ -1,0 +1,220 @@
+"""Flax (Linen) modules: observation encoders, ChunkActor, twin ChunkCritic, GoalNet.
+
+Shapes: B = batch, C = chunk length, A = action size, H = hidden width.
+
+The GRU is written by hand (`ChunkGRU`) for speed: its input projections for all C steps are one
+matmul, and the recurrence over the (static, small) C steps is unrolled, so XLA fuses each step's
+gate arithmetic with its hidden-state matmul. Its math is the standard GRU of Cho et al. (as
+``flax.linen.GRUCell``): r = σ(W_ir x + W_hr h), z = σ(W_iz x + W_hz h),
+n = tanh(W_in x + r ⊙ (W_hn h + b_hn)), h' = (1 − z) ⊙ n + z ⊙ h.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+Obs = dict[str, jax.Array]
+
+
+def mlp_block(x: jax.Array, width: int, name: str) -> jax.Array:
+    """Dense → LayerNorm → SiLU."""
+    x = nn.Dense(width, name=f"{name}_dense")(x)
+    x = nn.LayerNorm(name=f"{name}_ln")(x)
+    return nn.silu(x)
+
+
+class StateEncoder(nn.Module):
+    """State observations: concatenates the float vector entries of the obs dict (sorted by key,
+    normalised by the fixed demo statistics the caller passes in), then a 2-layer MLP.
+
+    obs: dict of f32 [B, d_k] → feature f32 [B, feature_dim]
+    """
+
+    hidden: int = 512
+    feature_dim: int = 512
+    keys: Sequence[str] = ("privileged", "proprio")
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        x = jnp.concatenate([obs[k].astype(jnp.float32) for k in self.keys], axis=-1)
+        x = mlp_block(x, self.hidden, "enc0")
+        x = mlp_block(x, self.feature_dim, "enc1")
+        return x
+
+
+class PixelEncoder(nn.Module):
+    """Multi-view CNN: per camera conv stack (32→64→128→256, 3×3, stride 2, LayerNorm, SiLU),
+    flattened and projected, fused with proprioception by an MLP.
+
+    obs["pixels"]: uint8 [B, cams, H, W, 3·F] (F stacked frames on the channel axis)
+    obs["proprio"]: f32 [B, P]  → feature f32 [B, feature_dim]
+    """
+
+    hidden: int = 512
+    feature_dim: int = 512
+    channels: Sequence[int] = (32, 64, 128, 256)
+    view_dim: int = 256
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        pix = obs["pixels"]
+        b, cams = pix.shape[0], pix.shape[1]
+        x = pix.astype(jnp.float32) / 255.0 - 0.5
+
+        # Per-camera weights: the conv tower is vmapped over the camera axis.
+        x = x.reshape((b, cams) + pix.shape[2:])
+        views = _ViewTowers(self.channels, self.view_dim, name="views")(x)  # [B, cams, view_dim]
+        fused = jnp.concatenate([views.reshape((b, -1)), obs["proprio"].astype(jnp.float32)], -1)
+        fused = mlp_block(fused, self.hidden, "fuse0")
+        return mlp_block(fused, self.feature_dim, "fuse1")
+
+
+class _ViewTower(nn.Module):
+    channels: Sequence[int]
+    view_dim: int
+
+    @nn.compact
+    def __call__(self, v: jax.Array) -> jax.Array:  # [B, H, W, ch]
+        for i, ch in enumerate(self.channels):
+            v = nn.Conv(ch, (3, 3), strides=(2, 2), padding="SAME", name=f"conv{i}")(v)
+            v = nn.LayerNorm(name=f"conv{i}_ln")(v)
+            v = nn.silu(v)
+        v = v.reshape((v.shape[0], -1))
+        return mlp_block(v, self.view_dim, "view")
+
+
+_ViewTowers = nn.vmap(
+    _ViewTower,
+    variable_axes={"params": 0},
+    split_rngs={"params": True},
+    in_axes=1,
+    out_axes=1,
+)
+
+
+def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str]) -> nn.Module:
+    if kind == "state":
+        return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys))
+    if kind == "pixels":
+        return PixelEncoder(hidden=hidden, feature_dim=feature_dim)
+    raise ValueError(f"encoder kind must be one of ('state', 'pixels'), got {kind!r}")
+
+
+class ChunkGRU(nn.Module):
+    """GRU over a short static sequence. x: [B, C, D] → hidden states [B, C, H]."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        h_dim = self.features
+        # All input projections in one matmul: [B, C, 3H] (gates r, z, n).
+        xi = nn.Dense(3 * h_dim, name="input")(x)
+        w_h = self.param("hidden_kernel", nn.initializers.orthogonal(), (h_dim, 3 * h_dim))
+        b_hn = self.param("hidden_bias_n", nn.initializers.zeros, (h_dim,))
+        h = jnp.zeros((x.shape[0], h_dim), x.dtype)
+        outs = []
+        for t in range(x.shape[1]):  # C is static and small: unrolled on purpose.
+            hh = h @ w_h
+            xr, xz, xn = jnp.split(xi[:, t], 3, axis=-1)
+            hr, hz, hn = jnp.split(hh, 3, axis=-1)
+            r = nn.sigmoid(xr + hr)
+            z = nn.sigmoid(xz + hz)
+            n = jnp.tanh(xn + r * (hn + b_hn))
+            h = (1.0 - z) * n + z * h
+            outs.append(h)
+        return jnp.stack(outs, axis=1)
+
+
+class ChunkActor(nn.Module):
+    """π(s) = A ∈ [-1, 1]^{C×A}: feature → (repeat C times ⊕ step one-hot) → MLP → GRU → head → tanh.
+
+    The "repeat and concatenate the one-hot" input is computed as Dense(feature) + Dense(one-hot),
+    which equals Dense on the concatenation without materialising C copies.
+    """
+
+    encoder: nn.Module
+    action_size: int
+    chunk_len: int
+    hidden: int = 512
+    gru: int = 512
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        feat = self.encoder(obs)  # [B, F]
+        step_emb = self.param(
+            "step_embed", nn.initializers.normal(0.02), (self.chunk_len, self.hidden)
+        )  # == Dense(one_hot(step)) without bias
+        x = nn.Dense(self.hidden, name="in")(feat)[:, None, :] + step_emb[None]
+        x = nn.silu(nn.LayerNorm(name="in_ln")(x))
+        x = mlp_block(x, self.hidden, "mlp1")
+        h = ChunkGRU(self.gru, name="gru")(x)
+        out = nn.Dense(self.action_size, name="head")(h)
+        return jnp.tanh(out)  # [B, C, A]
+
+
+class ChunkCritic(nn.Module):
+    """Q(s, A): per GRU step k the input is (feature, a_k, one-hot k); Q read from the last step."""
+
+    encoder: nn.Module
+    chunk_len: int
+    hidden: int = 512
+    gru: int = 512
+
+    @nn.compact
+    def __call__(self, obs: Obs, actions: jax.Array) -> jax.Array:  # actions [B, C, A]
+        feat = self.encoder(obs)
+        step_emb = self.param(
+            "step_embed", nn.initializers.normal(0.02), (self.chunk_len, self.hidden)
+        )
+        x = (
+            nn.Dense(self.hidden, name="in_feat")(feat)[:, None, :]
+            + nn.Dense(self.hidden, use_bias=False, name="in_act")(actions)
+            + step_emb[None]
+        )
+        x = nn.silu(nn.LayerNorm(name="in_ln")(x))
+        x = mlp_block(x, self.hidden, "mlp1")
+        h = ChunkGRU(self.gru, name="gru")(x)
+        return nn.Dense(1, name="q")(h[:, -1])[:, 0]  # [B]
+
+
+class TwinCritic(nn.Module):
+    """Two independent ChunkCritics run as one vmapped network. Returns q: [2, B]."""
+
+    make_critic: Callable[[], nn.Module]
+
+    @nn.compact
+    def __call__(self, obs: Obs, actions: jax.Array) -> jax.Array:
+        VCritic = nn.vmap(
+            _CriticWrapper,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=2,
+        )
+        return VCritic(self.make_critic, name="twin")(obs, actions)
+
+
+class _CriticWrapper(nn.Module):
+    make_critic: Callable[[], nn.Module]
+
+    @nn.compact
+    def __call__(self, obs, actions):
+        return self.make_critic()(obs, actions)
+
+
+class GoalNet(nn.Module):
+    """G(s): the state encoder's architecture with a 1024-d output (paper: 'same as the state
+    encoder'). obs → f32 [B, goal_dim]."""
+
+    encoder: nn.Module
+    goal_dim: int = 1024
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        return nn.Dense(self.goal_dim, name="out")(self.encoder(obs))

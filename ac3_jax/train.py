@@ -1,0 +1,433 @@
+"""The AC3 training loop: one jitted iteration = E vectorised env steps + U gradient updates.
+
+Data flow of one iteration (all on device, one ``jax.jit``, train state donated):
+  env obs → actor chunk (+ exploration noise) → temporal ensemble → BatchEnv.step (MJX)
+  → anchor reward (goal latents vs demo bank) → replay.add + success relabelling      × E
+  replay.sample_mixed (demos ∪ online) → critic n-step TD → success-masked actor → soft target × U
+The host loop only logs, evaluates and checkpoints.
+
+``ac3_jax`` never imports ``envs``: ``Trainer`` takes a factory ``make_batch_env(num_envs)``
+returning an object with the BatchEnv protocol (``reset(key)``, ``step(state, action)``,
+``env``); only the CLI entry point ``main`` imports ``envs`` to build the task and its demos.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ac3_jax import ensemble, goal, replay, targets
+from ac3_jax.agent import Agent, AgentState, ObsNorm, obs_norm_from_demos
+from ac3_jax.checkpoint import Checkpointer
+from ac3_jax.config import TrainConfig, to_dict, validate
+from ac3_jax.evaluate import make_evaluator
+from ac3_jax.metrics import MetricsWriter, to_python
+
+
+@struct.dataclass
+class DemoArrays:
+    """Demos padded to a common length. obs: dict [D, L_max+1, ...] (states 0..L incl. the
+    terminal one), actions f32 [D, L_max, A], rewards f32 [D, L_max], lengths int32 [D],
+    terminated bool [D] (ended by success/fail rather than the time limit)."""
+
+    obs: dict[str, Any]
+    actions: Any
+    rewards: Any
+    lengths: Any
+    terminated: Any
+
+
+@struct.dataclass
+class Constants:
+    """Computed once at the start from the demos and the seed; saved with every checkpoint."""
+
+    demos: replay.Storage
+    obs_norm: ObsNorm
+    goal_params: Any
+    goal_bank: jax.Array  # f32 [M, goal_dim]
+
+
+@struct.dataclass
+class TrainState:
+    agent: AgentState
+    online: replay.Storage
+    env_state: Any
+    ensemble: ensemble.EnsembleState
+    episode_id: jax.Array  # int32 [B]
+    key: jax.Array
+    env_steps: jax.Array  # int32 [] transitions collected (method=bc: always 0)
+    iteration: jax.Array  # int32 []
+
+
+def float_keys(spec: dict) -> tuple[str, ...]:
+    """Float vector observation keys, sorted (what the state encoder concatenates)."""
+    return tuple(sorted(k for k, v in spec.items() if v.dtype != jnp.uint8 and len(v.shape) == 1))
+
+
+class Trainer:
+    """Builds the agent, the jitted iteration and the evaluator for one config and one env."""
+
+    def __init__(self, cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArrays):
+        validate(cfg)
+        self.cfg = cfg
+        self.benv = make_batch_env(cfg.num_envs)
+        self.env = self.benv.env
+        self.demos = demos
+        spec = self.env.observation_spec()
+        self.obs_spec = spec
+        self.state_keys = float_keys(spec)
+        self.frame_stack: dict[str, int] = {}
+        A = self.env.action_size
+        if demos.actions.shape[-1] != A:
+            raise ValueError(f"demos have action size {demos.actions.shape[-1]}, env {A}")
+        self.agent = Agent(
+            A, "pixels" if cfg.obs == "pixels" else "state", self.state_keys, cfg.agent,
+            cfg.network, use_critic=cfg.method == "ac3",
+        )
+        self.rows = cfg.buffer_size // cfg.num_envs
+        self.evaluator = make_evaluator(
+            make_batch_env(cfg.eval_episodes), self.agent, cfg.execution, cfg.ensemble_weight,
+            cfg.agent.chunk_len,
+        )
+        self._iteration = jax.jit(self._iteration_impl, donate_argnums=(0,))
+        self.trace_count = 0  # incremented when the iteration is (re)traced
+
+    # ---- setup ----------------------------------------------------------------------------------
+    def init(self, key: jax.Array) -> tuple[TrainState, Constants, dict]:
+        cfg = self.cfg
+        k_agent, k_goal, k_env, k_train, k_gnet = jax.random.split(key, 5)
+        d = self.demos
+        demo_store = replay.from_demos(
+            d.obs, d.actions, d.rewards, jnp.asarray(d.lengths, jnp.int32),
+            jnp.asarray(d.terminated, bool),
+        )
+        # Observation normalisation from the demo states (valid rows only).
+        lengths = np.asarray(d.lengths)
+        T = next(iter(d.obs.values())).shape[1]
+        valid = (np.arange(T)[None, :] <= lengths[:, None]).reshape(-1)
+        flat = {k: jnp.asarray(v).reshape((-1,) + v.shape[2:]) for k, v in d.obs.items()}
+        obs_norm = obs_norm_from_demos(flat, jnp.asarray(valid), self.state_keys)
+
+        example = {k: jnp.zeros((1,) + v.shape, v.dtype) for k, v in self.obs_spec.items()}
+        agent_state = self.agent.init(k_agent, example)
+        info = {}
+        goal_params = self.agent.goal_net.init(k_gnet, example)["params"]
+        use_goal = cfg.method == "ac3" and cfg.reward.shaping != "none"
+        if use_goal:
+            t0 = time.time()
+            goal_params, hist = goal.pretrain(
+                self.goal_apply, goal_params, {k: jnp.asarray(v) for k, v in d.obs.items()},
+                lengths, cfg.reward, k_goal, normalize=obs_norm,
+            )
+            info["goal/pretrain_s"] = time.time() - t0
+            info["goal/loss_first"], info["goal/loss_last"] = hist[0], hist[-1]
+            bank = goal.latent_bank(self.goal_apply, goal_params,
+                                    {k: jnp.asarray(v) for k, v in d.obs.items()}, lengths, obs_norm)
+        else:
+            bank = jnp.zeros((1, cfg.network.goal_dim), jnp.float32)
+        const = Constants(demos=demo_store, obs_norm=obs_norm, goal_params=goal_params, goal_bank=bank)
+
+        online = replay.init_storage(self.obs_spec, self.env.action_size, self.rows, cfg.num_envs)
+        env_state = self.benv.reset(k_env)
+        ts = TrainState(
+            agent=agent_state,
+            online=online,
+            env_state=env_state,
+            ensemble=ensemble.init(cfg.num_envs, cfg.agent.chunk_len, self.env.action_size),
+            episode_id=jnp.arange(cfg.num_envs, dtype=jnp.int32),
+            key=k_train,
+            env_steps=jnp.zeros((), jnp.int32),
+            iteration=jnp.zeros((), jnp.int32),
+        )
+        return ts, const, info
+
+    def goal_apply(self, params, obs):
+        return self.agent.goal_net.apply({"params": params}, obs)
+
+    # ---- the jitted iteration ----------------------------------------------------------------
+    def _collect_step(self, ts: TrainState, const: Constants):
+        cfg, B = self.cfg, self.cfg.num_envs
+        key, k_act = jax.random.split(ts.key)
+        es = ts.env_state
+        obs = es.obs
+        nobs = const.obs_norm(obs)
+        chunk = self.agent.act(ts.agent.actor, nobs, k_act, explore=True)
+        ens = ensemble.reset(ts.ensemble, es.step == 0)
+        ens, action = ensemble.act(ens, chunk, cfg.execution, cfg.ensemble_weight)
+        if cfg.reward.shaping != "none":
+            dist = targets.min_sq_distance(self.goal_apply(const.goal_params, nobs), const.goal_bank)
+            intrinsic = targets.anchor_reward(
+                dist, es.step, cfg.reward.anchor_interval, cfg.reward.margin, cfg.reward.bonus,
+                cfg.reward.shaping, self.env.max_episode_steps,
+            )
+        else:
+            dist = jnp.zeros((B,), jnp.float32)
+            intrinsic = jnp.zeros((B,), jnp.float32)
+        new_es, ep = self.benv.step(es, action)
+        last = es.done
+        row = replay.Row(
+            obs=obs, action=action, reward=new_es.reward, intrinsic=intrinsic,
+            terminated=jnp.logical_and(new_es.terminated, ~last),
+            truncated=jnp.logical_and(new_es.truncated, ~last), last=last,
+            step=es.step, episode=ts.episode_id,
+        )
+        online = replay.add(ts.online, row)
+        online = replay.mark_success(online, ts.episode_id, ep.done, ep.success)
+        episode_id = jnp.where(last, ts.episode_id + B, ts.episode_id)
+        anchor = jnp.logical_and(~last, es.step % cfg.reward.anchor_interval == 0)
+        m = {
+            "env/episodes": ep.done.sum(),
+            "env/successes": jnp.logical_and(ep.done, ep.success).sum(),
+            "env/length_sum": jnp.where(ep.done, ep.length, 0).sum(),
+            "env/intrinsic_sum": intrinsic.sum(),
+            "env/anchor_hits": jnp.logical_and(anchor, intrinsic > 0).sum(),
+            "env/anchor_points": anchor.sum(),
+            "env/anchor_dist_sum": jnp.where(anchor, dist, 0.0).sum(),
+        }
+        ts = ts.replace(
+            online=online, env_state=new_es, ensemble=ens, episode_id=episode_id, key=key,
+            env_steps=ts.env_steps + B,
+        )
+        return ts, m
+
+    def _sample(self, online, const, key):
+        cfg, a = self.cfg, self.cfg.agent
+        if cfg.method == "bc":
+            batch = replay.sample(const.demos, key, a.batch_size, a.chunk_len, a.nstep,
+                                  frame_stack=self.frame_stack)
+        else:
+            batch = replay.sample_mixed(
+                online, const.demos, key, a.batch_size, a.chunk_len, a.nstep,
+                demo_fraction=None if cfg.demo_fraction < 0 else cfg.demo_fraction,
+                success_only_fraction=0.5 if cfg.merged_batch else None,
+                frame_stack=self.frame_stack,
+            )
+        return batch.replace(obs=const.obs_norm(batch.obs), next_obs=const.obs_norm(batch.next_obs))
+
+    def _update_step(self, ts: TrainState, const: Constants):
+        key, k_s, k_u = jax.random.split(ts.key, 3)
+        batch = self._sample(ts.online, const, k_s)
+        agent, m = self.agent.update(ts.agent, batch, k_u)
+        m["batch/valid_frac"] = batch.valid.mean()
+        m["batch/success_frac"] = jnp.logical_and(batch.valid, batch.success).mean()
+        return ts.replace(agent=agent, key=key), (m, batch)
+
+    def _iteration_impl(self, ts: TrainState, const: Constants):
+        self.trace_count += 1  # Python side effect: runs only while tracing
+        cfg = self.cfg
+        env_m = {}
+        if cfg.method == "ac3":
+            ts, env_ms = jax.lax.scan(lambda c, _: self._collect_step(c, const), ts, None,
+                                      length=cfg.env_steps_per_iter)
+            env_m = jax.tree.map(lambda x: x.sum(0), env_ms)
+
+        def upd(c, _):
+            c, (m, _) = self._update_step(c, const)
+            return c, m
+
+        ts, upd_ms = jax.lax.scan(upd, ts, None, length=cfg.updates_per_iter)
+        m = {k: v.mean(0) for k, v in upd_ms.items() if not k.endswith("target_q_max")}
+        for k, v in upd_ms.items():
+            if k.endswith("target_q_max"):
+                m[k] = v.max(0)
+        if cfg.method == "ac3":
+            key, k_s = jax.random.split(ts.key)
+            m.update(self.agent.q_diagnostics(ts.agent, self._sample(ts.online, const, k_s)))
+            ts = ts.replace(key=key)
+        m.update(env_m)
+        return ts.replace(iteration=ts.iteration + 1), m
+
+    def iteration(self, ts: TrainState, const: Constants):
+        return self._iteration(ts, const)
+
+    def evaluate(self, ts: TrainState, const: Constants, key: jax.Array) -> dict:
+        return self.evaluator(ts.agent.actor, const.obs_norm, key)
+
+
+# ---- the host loop -------------------------------------------------------------------------
+def _progress(enabled: bool, total: int):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+
+        return tqdm(total=total, unit="step", dynamic_ncols=True, smoothing=0.1)
+    except ImportError:
+        return None
+
+
+def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArrays,
+          log: Callable[[str], None] = print) -> dict:
+    """Runs (or resumes) one training run; returns a summary dict (also written as summary.json)."""
+    trainer = Trainer(cfg, make_batch_env, demos)
+    run_dir = cfg.resolved_run_dir()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt = Checkpointer(run_dir / "checkpoints", cfg.max_checkpoints)
+    key = jax.random.PRNGKey(cfg.seed)
+    k_init, k_eval = jax.random.split(key)
+
+    t0 = time.time()
+    ts, const, info = trainer.init(k_init)
+    if cfg.resume and ckpt.latest_step() is not None:
+        (ts, const), meta = ckpt.restore((ts, const))
+        saved = meta.get("config", {})
+        for f in ("task", "method", "obs", "num_envs", "seed"):
+            if saved.get(f) != getattr(cfg, f):
+                raise ValueError(f"--resume: checkpoint has {f}={saved.get(f)!r}, config has {getattr(cfg, f)!r}")
+        log(f"resumed from {ckpt.directory} at step {ckpt.latest_step()}")
+    elif ckpt.latest_step() is not None:
+        raise ValueError(f"{run_dir} already holds checkpoints; pass --resume to continue it or "
+                         "choose another --run-dir")
+    (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+    writer = MetricsWriter(run_dir)
+    if info:
+        writer.write(0, info, "setup")
+
+    per_iter = cfg.updates_per_iter if cfg.method == "bc" else cfg.transitions_per_iter
+
+    def progress_step(ts) -> int:
+        return int(ts.agent.updates) if cfg.method == "bc" else int(ts.env_steps)
+
+    step = progress_step(ts)
+    next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
+    next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    next_log = (step // cfg.log_every + 1) * cfg.log_every
+    bar = _progress(cfg.progress, cfg.total_env_steps)
+    if bar is not None:
+        bar.update(step)
+    acc: dict[str, float] = {}
+    n_acc = 0
+    t_log, step_log, upd_log = time.time(), step, int(ts.agent.updates)
+    eval_hist: list[dict] = []
+    last_eval: dict = {}
+
+    def do_eval(ts, step):
+        nonlocal last_eval
+        ke = jax.random.fold_in(k_eval, step)
+        m = to_python(trainer.evaluate(ts, const, ke))
+        m["time/wall_s"] = time.time() - t0
+        writer.write(step, m, "eval")
+        eval_hist.append({"step": step, **m})
+        last_eval = m
+        return m
+
+    if step == 0:
+        do_eval(ts, 0)
+    while step < cfg.total_env_steps:
+        ts, m = trainer.iteration(ts, const)
+        step += per_iter
+        m = to_python(jax.device_get(m))
+        for k, v in m.items():
+            acc[k] = acc.get(k, 0.0) + v
+        n_acc += 1
+        if bar is not None:
+            bar.update(per_iter)
+        if step >= next_log or step >= cfg.total_env_steps:
+            now = time.time()
+            dt = max(now - t_log, 1e-9)
+            upd = int(ts.agent.updates)
+            row = {k: v / n_acc for k, v in acc.items() if not k.startswith("env/")}
+            if "env/episodes" in acc:
+                eps = acc["env/episodes"]
+                row["train/episodes"] = eps
+                row["train/success_rate"] = acc["env/successes"] / eps if eps else float("nan")
+                row["train/episode_length"] = acc["env/length_sum"] / eps if eps else float("nan")
+                row["train/intrinsic_per_step"] = acc["env/intrinsic_sum"] / (n_acc * cfg.transitions_per_iter)
+                pts = acc["env/anchor_points"]
+                row["train/anchor_hit_rate"] = acc["env/anchor_hits"] / pts if pts else float("nan")
+                row["train/anchor_dist"] = acc["env/anchor_dist_sum"] / pts if pts else float("nan")
+            row["time/env_steps_per_s"] = (step - step_log) / dt if cfg.method == "ac3" else 0.0
+            row["time/updates_per_s"] = (upd - upd_log) / dt
+            row["time/wall_s"] = now - t0
+            writer.write(step, row, "train")
+            if bar is not None:
+                bar.set_postfix({
+                    "sps": f"{row['time/env_steps_per_s']:.0f}", "ups": f"{row['time/updates_per_s']:.0f}",
+                    "succ": f"{last_eval.get('eval/success_rate', float('nan')):.2f}",
+                    "Q": f"{row.get('critic/q_mean', float('nan')):.3f}",
+                })
+            acc, n_acc = {}, 0
+            t_log, step_log, upd_log = now, step, upd
+            next_log = (step // cfg.log_every + 1) * cfg.log_every
+        if step >= next_eval or step >= cfg.total_env_steps:
+            do_eval(ts, step)
+            next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
+        if step >= next_ckpt or step >= cfg.total_env_steps:
+            ckpt.save(step, (ts, const), to_dict(cfg), {"env_steps": int(ts.env_steps),
+                                                         "updates": int(ts.agent.updates)})
+            next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    if bar is not None:
+        bar.close()
+    ckpt.close()
+    writer.close()
+    last3 = [e["eval/success_rate"] for e in eval_hist[-3:]]
+    summary = {
+        "task": cfg.task, "method": cfg.method, "obs": cfg.obs, "seed": cfg.seed,
+        "steps": step, "updates": int(ts.agent.updates), "env_steps": int(ts.env_steps),
+        "wall_s": time.time() - t0, "final_success_rate": last_eval.get("eval/success_rate"),
+        "success_last3_mean": float(np.mean(last3)) if last3 else None,
+        "device": jax.devices()[0].device_kind, "retraces": trainer.trace_count,
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+# ---- CLI -------------------------------------------------------------------------------------
+def build_config(argv: list[str] | None = None) -> TrainConfig:
+    """--preset NAME picks the defaults (experiments/configs/NAME.json); other flags override.
+    With no --preset: 'paper' on an accelerator, 'cpu' otherwise (and says so)."""
+    import sys
+
+    import tyro
+
+    from ac3_jax.config import load_preset
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    preset = None
+    for i, a in enumerate(argv):
+        if a == "--preset" and i + 1 < len(argv):
+            preset = argv[i + 1]
+            del argv[i : i + 2]
+            break
+        if a.startswith("--preset="):
+            preset = a.split("=", 1)[1]
+            del argv[i]
+            break
+    if not preset:
+        accel = jax.default_backend() != "cpu"
+        preset = "paper" if accel else "cpu"
+        if not accel:
+            print("No accelerator found: using the 'cpu' preset (pass --preset paper to override).")
+    base = load_preset(preset)
+    return tyro.cli(TrainConfig, default=base, args=argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg = build_config(argv)
+    from envs.core import BatchEnv
+    from envs.registry import TASKS, make
+    from envs import demos as demo_lib
+
+    validate(cfg, tuple(TASKS))
+    env_opts = dict(cfg.env_options)
+    env = make(cfg.task, obs=cfg.obs, **env_opts)
+    demos = demo_lib.load_or_generate(cfg.task, cfg.num_demos, cfg.demo_path or None, seed=0,
+                                      env_options=env_opts)
+    arrays = DemoArrays(**demo_lib.to_padded_arrays(demos, obs=cfg.obs))
+    print(f"task={cfg.task} method={cfg.method} obs={cfg.obs} preset={cfg.preset} "
+          f"device={jax.devices()[0].device_kind} demos={len(arrays.lengths)}")
+    summary = train(cfg, lambda n: BatchEnv(env, n), arrays)
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
