@@ -1,0 +1,175 @@
+"""Trainer: no recompilation, a critic that learns a known Q, checkpoint round-trip, bit-for-bit
+resume, corrupt checkpoints refused, bad configs refused, chunk-wise BC, the CLI smoke run."""
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ac3_jax import config as cfg_lib
+from ac3_jax.checkpoint import Checkpointer, CheckpointError
+from ac3_jax.config import AgentConfig, NetworkConfig, RewardConfig, TrainConfig, validate
+from ac3_jax.train import Trainer, train
+
+from tests.probe_utils import make_benv, probe_demos, tiny_config
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def probe():
+    env, mk = make_benv(6)
+    return env, mk, probe_demos(env, 2)
+
+
+def test_iteration_does_not_retrace(probe, tmp_path):
+    env, mk, demos = probe
+    tr = Trainer(tiny_config(tmp_path), mk, demos)
+    ts, const, _ = tr.init(jax.random.PRNGKey(0))
+    for _ in range(3):
+        ts, m = tr.iteration(ts, const)
+    jax.block_until_ready(m)
+    assert tr.trace_count == 1
+    assert int(ts.env_steps) == 3 * 4 * 2 and int(ts.agent.updates) == 3 * 4
+    assert all(np.isfinite(np.asarray(v)).all() for v in m.values())
+
+
+def test_critic_learns_known_q(probe, tmp_path):
+    """probe_countdown: Q(s_t, A) = γ^(L-1-t) for every chunk (L = 6). λ_Q = 0 isolates the
+    critic: with the Q term on, this tiny high-lr actor finds chunks where Q extrapolates upward
+    and the bootstrapped targets inherit it (about +0.1 here; see experiments/NOTES.md)."""
+    env, mk, demos = probe
+    gamma = 0.9
+    cfg = tiny_config(
+        tmp_path, updates_per_iter=100, env_steps_per_iter=8, num_envs=4,
+        network=NetworkConfig(hidden=32, gru=32, feature_dim=32, goal_dim=8),
+        agent=AgentConfig(batch_size=64, chunk_len=4, nstep=2, gamma=gamma, critic_lr=3e-3,
+                          actor_lr=1e-3, tau=0.05, lambda_q=0.0),
+        reward=RewardConfig(shaping="none"),
+    )
+    tr = Trainer(cfg, mk, demos)
+    ts, const, _ = tr.init(jax.random.PRNGKey(1))
+    for _ in range(16):
+        ts, m = tr.iteration(ts, const)
+    # Q at the executed chunks of sampled transitions (demo and online) vs the known value.
+    batch = tr._sample(ts.online, const, jax.random.PRNGKey(7))
+    q = np.asarray(tr.agent.critic_apply(ts.agent.critic, batch.obs, batch.actions).min(0))
+    want = gamma ** (env.length - 1 - np.asarray(batch.step))
+    valid = np.asarray(batch.valid)
+    assert valid.sum() > 32 and np.asarray(batch.source).min() == 0  # online samples included
+    np.testing.assert_allclose(q[valid], want[valid], atol=0.08)
+
+
+def _leaves(run_dir: Path, step: int, target):
+    ck = Checkpointer(run_dir / "checkpoints")
+    restored, meta = ck.restore(target, step)
+    ck.close()
+    return jax.tree.leaves(restored), meta
+
+
+def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
+    env, mk, demos = probe
+    cfg_a = tiny_config(tmp_path / "a", total_env_steps=48, checkpoint_every=16)
+    train(cfg_a, mk, demos, log=lambda s: None)
+    run_a = Path(cfg_a.run_dir)
+    steps = sorted(int(p.name) for p in (run_a / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps[-1] == 48 and 16 in steps or 32 in steps
+    # Second run: copy A's folder, drop the final checkpoint, resume from the middle one.
+    run_b = tmp_path / "b" / "run"
+    shutil.copytree(run_a, run_b)
+    shutil.rmtree(run_b / "checkpoints" / "48")
+    cfg_b = dataclasses.replace(cfg_a, run_dir=str(run_b), resume=True)
+    train(cfg_b, mk, demos, log=lambda s: None)
+    tr = Trainer(cfg_a, mk, demos)
+    target = tr.init(jax.random.PRNGKey(0))[:2]
+    la, meta = _leaves(run_a, 48, target)
+    lb, _ = _leaves(run_b, 48, target)
+    assert meta["config"]["task"] == "probe_countdown" and meta["format_version"] == 1
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # A fresh (non-resume) run into a folder with checkpoints is refused, nothing overwritten.
+    with pytest.raises(ValueError, match="--resume"):
+        train(dataclasses.replace(cfg_a, resume=False), mk, demos)
+
+
+def test_corrupt_checkpoint_refused(probe, tmp_path):
+    env, mk, demos = probe
+    cfg = tiny_config(tmp_path, total_env_steps=16, checkpoint_every=16)
+    train(cfg, mk, demos, log=lambda s: None)
+    ck_dir = Path(cfg.run_dir) / "checkpoints" / "16"
+    # Damage every data file of the saved state.
+    n = 0
+    for p in (ck_dir / "state").rglob("*"):
+        if p.is_file():
+            p.write_bytes(b"\x00garbage")
+            n += 1
+    assert n > 0
+    with pytest.raises(CheckpointError):
+        train(dataclasses.replace(cfg, resume=True), mk, demos)
+    # A checkpoint of a different structure (another chunk length) is refused too.
+    other = tiny_config(tmp_path / "o", total_env_steps=16, checkpoint_every=16)
+    train(other, mk, demos, log=lambda s: None)
+    bad = dataclasses.replace(other, resume=True, agent=AgentConfig(batch_size=8, chunk_len=3, nstep=2))
+    with pytest.raises(CheckpointError, match="does not match"):
+        train(bad, mk, demos)
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        (dict(agent=AgentConfig(chunk_len=4, nstep=5)), "agent.nstep"),
+        (dict(agent=AgentConfig(critic_lr=-1.0)), "agent.critic_lr"),
+        (dict(num_envs=0), "num_envs"),
+        (dict(buffer_size=64, agent=AgentConfig(batch_size=128, chunk_len=4, nstep=2)), "batch_size"),
+        (dict(reward=RewardConfig(shaping="quadratic")), "reward.shaping"),
+        (dict(execution="closed"), "execution"),
+    ],
+)
+def test_bad_config_names_field(change, field):
+    cfg = dataclasses.replace(TrainConfig(num_envs=2, buffer_size=1000), **change)
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        validate(cfg)
+
+
+def test_unknown_task_and_preset():
+    with pytest.raises(ValueError, match="valid tasks"):
+        validate(TrainConfig(task="nope"), ("a", "b"))
+    with pytest.raises(ValueError, match="available presets"):
+        cfg_lib.load_preset("does_not_exist")
+
+
+def test_bc_method_trains_actor_only(probe, tmp_path):
+    env, mk, demos = probe
+    cfg = tiny_config(tmp_path, method="bc", total_env_steps=40, updates_per_iter=20)
+    summary = train(cfg, mk, demos, log=lambda s: None)
+    assert summary["env_steps"] == 0 and summary["updates"] == 40
+    rows = [json.loads(l) for l in (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()]
+    train_rows = [r for r in rows if r["kind"] == "train"]
+    assert train_rows and "critic/loss" not in train_rows[-1]
+    assert train_rows[-1]["actor/bc_loss"] < train_rows[0]["actor/bc_loss"]
+
+
+def test_make_train_smoke(tmp_path):
+    """The README's command with the smoke preset, through make (installs nothing: .venv exists)."""
+    run_dir = tmp_path / "smoke"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    out = subprocess.run(
+        ["make", "-s", "train", "TASK=probe_countdown", "PRESET=smoke",
+         f"ARGS=--run-dir {run_dir}"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900,
+    )
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["task"] == "probe_countdown" and summary["retraces"] == 1
+    for f in ("metrics.jsonl", "train.csv", "eval.csv", "config.json"):
+        assert (run_dir / f).exists(), f
+    assert any((run_dir / "tb").iterdir())
