@@ -1,0 +1,146 @@
+"""AC3 training throughput: gradient updates/s (pure update loop, jitted scan of U updates) at
+several batch sizes, and env steps/s + updates/s of the full collect-and-update iteration.
+
+  python experiments/bench/train_throughput.py --task saucepan_to_hob --batch-sizes 256 1024 2048
+
+Writes experiments/results/train_throughput.json (device, jax version, date, command).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from ac3_jax.config import AgentConfig, NetworkConfig, RewardConfig, load_preset  # noqa: E402
+from ac3_jax.train import DemoArrays, Trainer  # noqa: E402
+
+
+def build(task: str, preset: str, overrides: dict, env_options: dict):
+    from envs import demos as demo_lib
+    from envs.core import BatchEnv
+    from envs.registry import make
+
+    cfg = load_preset(preset)
+    cfg = dataclasses.replace(cfg, task=task, progress=False, env_options=env_options, **overrides)
+    env = make(task, **env_options)
+    demos = demo_lib.load_or_generate(task, cfg.num_demos, None, seed=0, env_options=env_options)
+    arrays = DemoArrays(**demo_lib.to_padded_arrays(demos))
+    return cfg, env, arrays, (lambda n: BatchEnv(env, n))
+
+
+def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int) -> dict:
+    def run(ts, const):
+        def body(c, _):
+            c, (m, _) = trainer._update_step(c, const)
+            return c, m["critic/loss"] if "critic/loss" in m else m["actor/loss"]
+
+        return jax.lax.scan(body, ts, None, length=n_updates)
+
+    f = jax.jit(run, donate_argnums=(0,))
+    t0 = time.perf_counter()
+    ts, l = f(ts, const)
+    jax.block_until_ready(l)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ts, l = f(ts, const)
+        jax.block_until_ready(l)
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    return {"compile_s": compile_s, "updates_per_s": n_updates / best,
+            "ms_per_update": 1e3 * best / n_updates, "ts": ts}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--task", default="saucepan_to_hob")
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024, 2048])
+    ap.add_argument("--updates", type=int, default=200, help="updates per timed jitted call")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--iterations", type=int, default=4, help="timed full iterations")
+    ap.add_argument("--small", action="store_true", help="tiny networks (CPU check)")
+    ap.add_argument("--env-options", default="{}", help="JSON dict for envs.make")
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/train_throughput.json"))
+    args = ap.parse_args()
+    env_options = json.loads(args.env_options)
+
+    small = dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16)) if args.small else {}
+    results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
+               "jax": jax.__version__, "date": datetime.now(timezone.utc).isoformat(),
+               "command": " ".join(sys.argv), "task": args.task, "preset": args.preset,
+               "update_only": [], "iteration": None}
+    base_cfg = None
+    for bs in args.batch_sizes:
+        agent = dataclasses.replace(small.get("agent", AgentConfig()), batch_size=bs)
+        ov = dict(small, agent=agent, reward=RewardConfig(shaping="none"))
+        cfg, env, arrays, mk = build(args.task, args.preset, ov, env_options)
+        base_cfg = base_cfg or cfg
+        tr = Trainer(cfg, mk, arrays)
+        ts, const, _ = tr.init(jax.random.PRNGKey(0))
+        # Fill the online buffer a little so sampling mixes demos and online rows.
+        ts, _ = tr.iteration(ts, const)
+        r = time_updates(tr, ts, const, args.updates, args.repeats)
+        r.pop("ts")
+        row = {"batch_size": bs, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
+               "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs}
+        print(json.dumps(row), flush=True)
+        results["update_only"].append(row)
+
+    # Full iteration of the preset (collect E x num_envs + U updates, anchor rewards on).
+    cfg, env, arrays, mk = build(args.task, args.preset, small, env_options)
+    tr = Trainer(cfg, mk, arrays)
+    t0 = time.perf_counter()
+    ts, const, info = tr.init(jax.random.PRNGKey(0))
+    init_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ts, m = tr.iteration(ts, const)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(args.iterations):
+        ts, m = tr.iteration(ts, const)
+    jax.block_until_ready(m)
+    dt = time.perf_counter() - t0
+    it = {
+        "num_envs": cfg.num_envs, "env_steps_per_iter": cfg.env_steps_per_iter,
+        "updates_per_iter": cfg.updates_per_iter, "batch_size": cfg.agent.batch_size,
+        "init_s_incl_goal_pretrain": init_s, "goal_pretrain_s": info.get("goal/pretrain_s"),
+        "compile_s": compile_s, "seconds_per_iteration": dt / args.iterations,
+        "env_steps_per_s": args.iterations * cfg.transitions_per_iter / dt,
+        "updates_per_s": args.iterations * cfg.updates_per_iter / dt,
+        "retraces": tr.trace_count,
+    }
+    # Collect-only cost: the same iteration with no updates.
+    cfg0 = dataclasses.replace(cfg, updates_per_iter=1)
+    tr0 = Trainer(cfg0, mk, arrays)
+    ts0, const0, _ = tr0.init(jax.random.PRNGKey(0))
+    ts0, m0 = tr0.iteration(ts0, const0)
+    jax.block_until_ready(m0)
+    t0 = time.perf_counter()
+    for _ in range(args.iterations):
+        ts0, m0 = tr0.iteration(ts0, const0)
+    jax.block_until_ready(m0)
+    dt0 = time.perf_counter() - t0
+    it["collect_only_env_steps_per_s"] = args.iterations * cfg.transitions_per_iter / dt0
+    print(json.dumps(it), flush=True)
+    results["iteration"] = it
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(results, indent=2))
+    print("wrote", args.out)
+
+
+if __name__ == "__main__":
+    main()
