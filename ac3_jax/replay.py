@@ -338,6 +338,37 @@ def _start_weights(storage: Storage, window: int, weights: jax.Array | None) -> 
     return w
 
 
+@struct.dataclass
+class DrawTable:
+    """Precomputed sampling table for flat weights w[M]: its cumsum and, per index, the next
+    positive-weight index. Build once per storage state (e.g. once per training iteration: the
+    storage does not change during the update scan) and draw from it many times."""
+
+    w: jax.Array  # f32[M]
+    cs: jax.Array  # f32[M]
+    nxt: jax.Array  # int32[M]
+
+
+def draw_table(w: jax.Array) -> DrawTable:
+    M = w.shape[0]
+    ar = jnp.arange(M)
+    pos = w > 0
+    nxt = jax.lax.cummin(jnp.where(pos, ar, M), reverse=True)  # next positive index >= i
+    last_pos = jnp.max(jnp.where(pos, ar, -1))
+    nxt = jnp.where(nxt >= M, last_pos, nxt)
+    return DrawTable(w=w, cs=jnp.cumsum(w), nxt=nxt.astype(jnp.int32))
+
+
+def _draw_from(key: jax.Array, table: DrawTable, n: int) -> tuple[jax.Array, jax.Array]:
+    M = table.w.shape[0]
+    total = table.cs[-1]
+    u = jax.random.uniform(key, (n,), jnp.float32) * total
+    idx = jnp.clip(jnp.searchsorted(table.cs, u, side="right"), 0, M - 1)
+    idx = jnp.where(total > 0, jnp.clip(table.nxt[idx], 0, M - 1), 0)
+    ok = (total > 0) & (table.w[idx] > 0)
+    return idx.astype(jnp.int32), ok
+
+
 def _draw(key: jax.Array, w: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
     """Draw n flat indices from unnormalised weights w[M] (with replacement). Returns (idx, ok).
 
@@ -345,19 +376,7 @@ def _draw(key: jax.Array, w: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
     through float rounding, moves to the next positive index). All-zero weights: idx 0, ok False.
     The f32 cumsum is exact for 0/1 weights while M < 2^24 (16.7M rows).
     """
-    M = w.shape[0]
-    cs = jnp.cumsum(w)
-    total = cs[-1]
-    u = jax.random.uniform(key, (n,), jnp.float32) * total
-    idx = jnp.clip(jnp.searchsorted(cs, u, side="right"), 0, M - 1)
-    ar = jnp.arange(M)
-    pos = w > 0
-    nxt = jax.lax.cummin(jnp.where(pos, ar, M), reverse=True)  # next positive index >= i
-    last_pos = jnp.max(jnp.where(pos, ar, -1))
-    nxt = jnp.where(nxt >= M, last_pos, nxt)
-    idx = jnp.where(total > 0, jnp.clip(nxt[idx], 0, M - 1), 0)
-    ok = (total > 0) & (w[idx] > 0)
-    return idx.astype(jnp.int32), ok
+    return _draw_from(key, draw_table(w), n)
 
 
 def _gather_obs(
@@ -488,23 +507,48 @@ def _mixed_part(
     w_on: jax.Array | None,
     w_dm: jax.Array | None,
     fs: dict[str, int],
+    tables: tuple[DrawTable, DrawTable] | None = None,
 ) -> Batch:
     k_src, k_on, k_dm = jax.random.split(key, 3)
-    W = max(int(chunk_len), int(nstep))
-    won = _start_weights(online, W, w_on).reshape(-1)
-    wdm = _start_weights(demos, W, w_dm).reshape(-1)
-    tot_on, tot_dm = jnp.sum(won), jnp.sum(wdm)
+    if tables is None:
+        tables = _tables(online, demos, chunk_len, nstep, w_on, w_dm)
+    t_on, t_dm = tables
+    tot_on, tot_dm = t_on.cs[-1], t_dm.cs[-1]
     if demo_fraction is None:
         p_demo = tot_dm / jnp.maximum(tot_on + tot_dm, 1e-30)
     else:
         frac = jnp.asarray(demo_fraction, jnp.float32)
         p_demo = jnp.where(tot_on <= 0, 1.0, jnp.where(tot_dm <= 0, 0.0, frac))
     is_demo = jax.random.uniform(k_src, (n,)) < p_demo
-    f_on, ok_on = _draw(k_on, won, n)
-    f_dm, ok_dm = _draw(k_dm, wdm, n)
+    f_on, ok_on = _draw_from(k_on, t_on, n)
+    f_dm, ok_dm = _draw_from(k_dm, t_dm, n)
     b_on = _gather(online, f_on, ok_on, chunk_len, nstep, fs, 0)
     b_dm = _gather(demos, f_dm, ok_dm, chunk_len, nstep, fs, 1)
     return _select(is_demo, b_on, b_dm)
+
+
+def _tables(online, demos, chunk_len, nstep, w_on=None, w_dm=None) -> tuple[DrawTable, DrawTable]:
+    W = max(int(chunk_len), int(nstep))
+    return (draw_table(_start_weights(online, W, w_on).reshape(-1)),
+            draw_table(_start_weights(demos, W, w_dm).reshape(-1)))
+
+
+@struct.dataclass
+class MixedTables:
+    """Sampling tables for :func:`sample_mixed`, computed once per storage state."""
+
+    rest: tuple  # (online, demo) DrawTables of the uniform part
+    succ: tuple | None  # (online, demo) DrawTables of the success-only part (merged batch)
+
+
+def prepare_mixed(online: Storage, demos: Storage, chunk_len: int, nstep: int,
+                  merged: bool = False) -> MixedTables:
+    """Precompute the draw tables of ``sample_mixed`` (valid starts, cumsums). The update scan
+    reuses them for every update of an iteration instead of rescanning the buffers each time."""
+    succ = None
+    if merged:
+        succ = _tables(online, demos, chunk_len, nstep, success_weights(online), success_weights(demos))
+    return MixedTables(rest=_tables(online, demos, chunk_len, nstep), succ=succ)
 
 
 def sample_mixed(
@@ -519,6 +563,7 @@ def sample_mixed(
     frame_stack: FrameStack = None,
     online_weights: jax.Array | None = None,
     demo_weights: jax.Array | None = None,
+    tables: MixedTables | None = None,
 ) -> Batch:
     """Sample N windows from an online storage and a demo storage (same obs keys and shapes).
 
@@ -534,6 +579,8 @@ def sample_mixed(
     per-storage ``*_weights`` (f32[T, B]) apply to the rest only.
 
     ``Batch.source`` is 0 for online samples, 1 for demo samples; ``Batch.index`` refers to it.
+    ``tables`` (from :func:`prepare_mixed` with no extra weights) skips recomputing the draw
+    tables; the per-storage weights are then ignored.
     """
     fs = _normalise_frame_stack(frame_stack)
     N = int(batch_size)
@@ -546,6 +593,7 @@ def sample_mixed(
             _mixed_part(
                 online, demos, k_succ, n_succ, chunk_len, nstep, demo_fraction,
                 success_weights(online), success_weights(demos), fs,
+                None if tables is None else tables.succ,
             )
         )
     if N - n_succ > 0:
@@ -553,6 +601,7 @@ def sample_mixed(
             _mixed_part(
                 online, demos, k_rest, N - n_succ, chunk_len, nstep, demo_fraction,
                 online_weights, demo_weights, fs,
+                None if tables is None else tables.rest,
             )
         )
     if len(parts) == 1:

@@ -198,7 +198,14 @@ class Trainer:
         )
         return ts, m
 
-    def _sample(self, online, const, key):
+    def _tables(self, online, const):
+        """Draw tables for this iteration's update scan (the buffers do not change during it)."""
+        a = self.cfg.agent
+        if self.cfg.method == "bc":
+            return None
+        return replay.prepare_mixed(online, const.demos, a.chunk_len, a.nstep, self.cfg.merged_batch)
+
+    def _sample(self, online, const, key, tables=None):
         cfg, a = self.cfg, self.cfg.agent
         if cfg.method == "bc":
             batch = replay.sample(const.demos, key, a.batch_size, a.chunk_len, a.nstep,
@@ -208,13 +215,13 @@ class Trainer:
                 online, const.demos, key, a.batch_size, a.chunk_len, a.nstep,
                 demo_fraction=None if cfg.demo_fraction < 0 else cfg.demo_fraction,
                 success_only_fraction=0.5 if cfg.merged_batch else None,
-                frame_stack=self.frame_stack,
+                frame_stack=self.frame_stack, tables=tables,
             )
         return batch.replace(obs=const.obs_norm(batch.obs), next_obs=const.obs_norm(batch.next_obs))
 
-    def _update_step(self, ts: TrainState, const: Constants):
+    def _update_step(self, ts: TrainState, const: Constants, tables=None):
         key, k_s, k_u = jax.random.split(ts.key, 3)
-        batch = self._sample(ts.online, const, k_s)
+        batch = self._sample(ts.online, const, k_s, tables)
         agent, m = self.agent.update(ts.agent, batch, k_u)
         m["batch/valid_frac"] = batch.valid.mean()
         m["batch/success_frac"] = jnp.logical_and(batch.valid, batch.success).mean()
@@ -229,8 +236,10 @@ class Trainer:
                                       length=cfg.env_steps_per_iter)
             env_m = jax.tree.map(lambda x: x.sum(0), env_ms)
 
+        tables = self._tables(ts.online, const)
+
         def upd(c, _):
-            c, (m, _) = self._update_step(c, const)
+            c, (m, _) = self._update_step(c, const, tables)
             return c, m
 
         ts, upd_ms = jax.lax.scan(upd, ts, None, length=cfg.updates_per_iter)
@@ -240,7 +249,7 @@ class Trainer:
                 m[k] = v.max(0)
         if cfg.method == "ac3":
             key, k_s = jax.random.split(ts.key)
-            m.update(self.agent.q_diagnostics(ts.agent, self._sample(ts.online, const, k_s)))
+            m.update(self.agent.q_diagnostics(ts.agent, self._sample(ts.online, const, k_s, tables)))
             ts = ts.replace(key=key)
         m.update(env_m)
         return ts.replace(iteration=ts.iteration + 1), m

@@ -486,3 +486,18 @@ def test_draw_exact_weights():
     freq = np.bincount(idx, minlength=50) / idx.size
     p = w / w.sum()
     assert np.all(np.abs(freq - p) < 5 * np.sqrt(p * (1 - p) / idx.size) + 1e-9)
+
+
+@pytest.mark.parametrize("succ", [None, 0.5])
+def test_prepared_tables_match_direct_sampling(stream, succ):
+    """prepare_mixed (draw tables built once per iteration) gives the very same batch."""
+    on = stream["snaps"][77]
+    dm, _ = make_demos()
+    key = jax.random.key(3)
+    fs = tuple(FS.items())
+    direct = replay.sample_mixed(on, dm, key, 64, C, NSTEP, success_only_fraction=succ, frame_stack=fs)
+    tables = replay.prepare_mixed(on, dm, C, NSTEP, merged=succ is not None)
+    cached = replay.sample_mixed(on, dm, key, 64, C, NSTEP, success_only_fraction=succ,
+                                 frame_stack=fs, tables=tables)
+    for a, b in zip(jax.tree.leaves(direct), jax.tree.leaves(cached)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

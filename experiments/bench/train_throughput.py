@@ -41,8 +41,10 @@ def build(task: str, preset: str, overrides: dict, env_options: dict):
 
 def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int) -> dict:
     def run(ts, const):
+        tables = trainer._tables(ts.online, const)
+
         def body(c, _):
-            c, (m, _) = trainer._update_step(c, const)
+            c, (m, _) = trainer._update_step(c, const, tables)
             return c, m["critic/loss"] if "critic/loss" in m else m["actor/loss"]
 
         return jax.lax.scan(body, ts, None, length=n_updates)
