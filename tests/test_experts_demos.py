@@ -1,0 +1,168 @@
+"""Scripted experts succeed in MJX (few seeds); demo generation, save / load and refusals.
+
+CPU only. ``envs.demos`` caches its jitted batched rollout per (task, options), so the
+generate / CLI calls below compile once per task (same batch size everywhere).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import demos as demos_mod
+from envs.experts import make_expert
+
+N_REACH = 4
+N_PAN = 3
+
+
+@pytest.fixture(scope="module")
+def reach_demos():
+    d = demos_mod.generate("reach_target_dual", num_demos=N_REACH, seed=0, max_attempts=N_REACH, batch_size=N_REACH)
+    return d, dict(demos_mod.generate.last_stats)
+
+
+@pytest.fixture(scope="module")
+def pan_demos():
+    d = demos_mod.generate("saucepan_to_hob", num_demos=N_PAN, seed=0, max_attempts=N_PAN, batch_size=N_PAN)
+    return d, dict(demos_mod.generate.last_stats)
+
+
+def _check_demos(demos, task, max_steps, obs_sizes):
+    for d in demos:
+        assert d.task == task and d.success and d.format_version == demos_mod.FORMAT_VERSION
+        L = d.length
+        assert 1 <= L <= max_steps
+        assert d.actions.shape == (L, 16) and d.actions.dtype == np.float32
+        assert np.all(np.abs(d.actions) <= 1.0)
+        assert d.rewards.shape == (L,)
+        assert d.rewards[-1] == 1.0 and np.all(d.rewards[:-1] == 0.0)  # success terminates
+        assert set(d.obs) == set(obs_sizes)
+        for k, n in obs_sizes.items():
+            assert d.obs[k].shape == (L + 1, n)
+        cfg = json.loads(d.config)
+        assert cfg["task"] == task and "versions" in cfg
+    # demos differ from each other
+    a0 = demos[0].actions
+    for d in demos[1:]:
+        n = min(len(a0), d.length)
+        assert not np.allclose(a0[:n], d.actions[:n])
+
+
+def test_reach_expert_succeeds(reach_demos):
+    demos, stats = reach_demos
+    assert stats == {"attempts": N_REACH, "successes": N_REACH}  # every seed succeeded
+    _check_demos(demos, "reach_target_dual", 100, {"proprio": 31, "privileged": 12})
+    assert [d.seed for d in demos] == list(range(N_REACH))
+
+
+def test_saucepan_expert_succeeds(pan_demos):
+    demos, stats = pan_demos
+    assert stats == {"attempts": N_PAN, "successes": N_PAN}
+    _check_demos(demos, "saucepan_to_hob", 440, {"proprio": 31, "privileged": 30})
+    for d in demos:
+        priv = d.obs["privileged"]
+        assert priv[-1, 27] == 1.0 and priv[-1, 28] == 0.0 and priv[-1, 29] == 0.0  # on hob, released
+        assert np.any(priv[:, 28] + priv[:, 29] > 0)  # was held at some point
+
+
+def test_saucepan_expert_varies_per_seed():
+    env = envs.make("saucepan_to_hob")
+    ex = make_expert(env)
+    keys = jax.random.split(jax.random.key(0), 16)
+    s0 = jax.jit(env.reset)(jax.random.key(0))
+    plans = jax.jit(jax.vmap(lambda k: ex.init(k, s0)))(keys)
+    sides = np.asarray(plans["side"])
+    assert 0 < sides.sum() < 16  # both hands get used
+    assert np.unique(np.round(np.asarray(plans["times"][:, -1]), 3)).size == 16
+    with pytest.raises(ValueError, match="hand"):
+        make_expert(env, hand="middle")
+
+
+def test_reach_demo_replays(reach_demos):
+    """The recorded actions, replayed open loop through env.step, reproduce the success."""
+    demos, _ = reach_demos
+    env = envs.make("reach_target_dual")
+    step = jax.jit(env.step)
+    reset = jax.jit(env.reset)
+    d = demos[0]
+    s = reset(jax.random.split(jax.random.key(d.seed))[0])  # the env half of the rollout key
+    np.testing.assert_allclose(s.obs["privileged"], d.obs["privileged"][0], atol=1e-6)
+    for t in range(d.length):
+        s = step(s, jnp.asarray(d.actions[t]))
+    assert bool(s.success)
+
+
+def test_save_load_roundtrip_and_refusals(tmp_path, reach_demos, pan_demos):
+    demos, _ = reach_demos
+    path = str(tmp_path / "reach.npz")
+    demos_mod.save(path, demos)
+    back = demos_mod.load(path, task="reach_target_dual")
+    assert len(back) == len(demos)
+    for a, b in zip(demos, back):
+        assert a.seed == b.seed and a.length == b.length and a.config == b.config
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        for k in a.obs:
+            np.testing.assert_array_equal(a.obs[k], b.obs[k])
+    assert len(demos_mod.load(path)) == len(demos)  # task=None: no task check
+
+    with pytest.raises(ValueError, match="task 'reach_target_dual', expected task 'saucepan_to_hob'"):
+        demos_mod.load(path, task="saucepan_to_hob")
+
+    # another format version
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["format_version"] = np.array(demos_mod.FORMAT_VERSION + 1)
+    other = str(tmp_path / "v2.npz")
+    np.savez(other, **arrays)
+    with pytest.raises(ValueError, match="format version"):
+        demos_mod.load(other, task="reach_target_dual")
+
+    # truncated file
+    raw = open(path, "rb").read()
+    trunc = str(tmp_path / "trunc.npz")
+    with open(trunc, "wb") as f:
+        f.write(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        demos_mod.load(trunc)
+
+    # garbage and foreign npz
+    junk = str(tmp_path / "junk.npz")
+    with open(junk, "wb") as f:
+        f.write(b"not a zip file at all")
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        demos_mod.load(junk)
+    foreign = str(tmp_path / "foreign.npz")
+    np.savez(foreign, x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a demo file"):
+        demos_mod.load(foreign)
+
+    # demos of two tasks cannot share a file
+    with pytest.raises(ValueError, match="several tasks"):
+        demos_mod.save(str(tmp_path / "mixed.npz"), demos[:1] + pan_demos[0][:1])
+
+
+def test_generate_argument_errors():
+    with pytest.raises(ValueError, match="num_demos"):
+        demos_mod.generate("reach_target_dual", num_demos=0)
+    with pytest.raises(ValueError, match="max_attempts"):
+        demos_mod.generate("reach_target_dual", num_demos=4, max_attempts=2)
+    with pytest.raises(ValueError, match="valid tasks"):
+        demos_mod.generate("nope", num_demos=1)
+
+
+def test_cli(tmp_path, reach_demos):
+    out = str(tmp_path / "cli" / "reach.npz")
+    rc = demos_mod.main(
+        ["--task", "reach_target_dual", "--num-demos", str(N_REACH), "--batch-size", str(N_REACH), "--out", out]
+    )
+    assert rc == 0 and os.path.exists(out)
+    back = demos_mod.load(out, task="reach_target_dual")
+    np.testing.assert_array_equal(back[0].actions, reach_demos[0][0].actions)  # deterministic
