@@ -423,14 +423,14 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = build_config(argv)
     from envs.core import BatchEnv
     from envs.registry import TASKS, make
-    from envs import demos as demo_lib
+    from envs import demo_store
 
     validate(cfg, tuple(TASKS))
     env_opts = dict(cfg.env_options)
     env = make(cfg.task, obs=cfg.obs, **env_opts)
-    demos = demo_lib.load_or_generate(cfg.task, cfg.num_demos, cfg.demo_path or None, seed=0,
-                                      env_options=env_opts)
-    arrays = DemoArrays(**demo_lib.to_padded_arrays(demos, obs=cfg.obs))
+    demos = demo_store.load_or_generate(cfg.task, cfg.num_demos, cfg.demo_path or None, seed=0,
+                                        env_options=env_opts)
+    arrays = DemoArrays(**demo_store.to_padded_arrays(demos))
     print(f"task={cfg.task} method={cfg.method} obs={cfg.obs} preset={cfg.preset} "
           f"device={jax.devices()[0].device_kind} demos={len(arrays.lengths)}")
     summary = train(cfg, lambda n: BatchEnv(env, n), arrays)

@@ -27,15 +27,15 @@ from ac3_jax.train import DemoArrays, Trainer  # noqa: E402
 
 
 def build(task: str, preset: str, overrides: dict, env_options: dict):
-    from envs import demos as demo_lib
+    from envs import demo_store
     from envs.core import BatchEnv
     from envs.registry import make
 
     cfg = load_preset(preset)
     cfg = dataclasses.replace(cfg, task=task, progress=False, env_options=env_options, **overrides)
     env = make(task, **env_options)
-    demos = demo_lib.load_or_generate(task, cfg.num_demos, None, seed=0, env_options=env_options)
-    arrays = DemoArrays(**demo_lib.to_padded_arrays(demos))
+    demos = demo_store.load_or_generate(task, cfg.num_demos, None, seed=0, env_options=env_options)
+    arrays = DemoArrays(**demo_store.to_padded_arrays(demos))
     return cfg, env, arrays, (lambda n: BatchEnv(env, n))
 
 
@@ -65,6 +65,11 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int) -> d
             "ms_per_update": 1e3 * best / n_updates, "ts": ts}
 
 
+def dump(results: dict, out: str) -> None:
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(results, indent=2))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--task", default="saucepan_to_hob")
@@ -92,14 +97,15 @@ def main():
         base_cfg = base_cfg or cfg
         tr = Trainer(cfg, mk, arrays)
         ts, const, _ = tr.init(jax.random.PRNGKey(0))
-        # Fill the online buffer a little so sampling mixes demos and online rows.
-        ts, _ = tr.iteration(ts, const)
+        # The online buffer is empty here (no MJX compile needed): samples come from the demos,
+        # but the draw tables and gathers over the full-size online buffer are still computed.
         r = time_updates(tr, ts, const, args.updates, args.repeats)
         r.pop("ts")
         row = {"batch_size": bs, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
                "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs}
         print(json.dumps(row), flush=True)
         results["update_only"].append(row)
+        dump(results, args.out)
 
     # Full iteration of the preset (collect E x num_envs + U updates, anchor rewards on).
     cfg, env, arrays, mk = build(args.task, args.preset, small, env_options)
@@ -116,7 +122,7 @@ def main():
         ts, m = tr.iteration(ts, const)
     jax.block_until_ready(m)
     dt = time.perf_counter() - t0
-    it = {
+    results["iteration"] = it = {
         "num_envs": cfg.num_envs, "env_steps_per_iter": cfg.env_steps_per_iter,
         "updates_per_iter": cfg.updates_per_iter, "batch_size": cfg.agent.batch_size,
         "init_s_incl_goal_pretrain": init_s, "goal_pretrain_s": info.get("goal/pretrain_s"),
@@ -125,6 +131,7 @@ def main():
         "updates_per_s": args.iterations * cfg.updates_per_iter / dt,
         "retraces": tr.trace_count,
     }
+    dump(results, args.out)
     # Collect-only cost: the same iteration with no updates.
     cfg0 = dataclasses.replace(cfg, updates_per_iter=1)
     tr0 = Trainer(cfg0, mk, arrays)
@@ -139,8 +146,7 @@ def main():
     it["collect_only_env_steps_per_s"] = args.iterations * cfg.transitions_per_iter / dt0
     print(json.dumps(it), flush=True)
     results["iteration"] = it
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=2))
+    dump(results, args.out)
     print("wrote", args.out)
 
 
