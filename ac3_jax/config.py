@@ -109,6 +109,12 @@ class TrainConfig:
     """Draw half of each batch from successful episodes (demos and online)."""
     demo_fraction: float = -1.0
     """Fixed fraction of each batch from the demos; < 0: uniform over demos ∪ online data."""
+    frame_stack: int = 4
+    """Frames stacked per camera in pixel mode (BiGym: 4); ignored for state observations."""
+    augment_pad: int = 4
+    """RandomShift padding for pixel observations (0 disables)."""
+    image_size: int = 84
+    """Camera resolution in pixel mode (passed to envs.make)."""
     eval_every: int = 10_000
     eval_episodes: int = 25
     checkpoint_every: int = 50_000
@@ -170,6 +176,9 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
         v = getattr(cfg, name)
         need(v > 0, f"{name}={v} must be > 0")
     need(cfg.execution in ("ensemble", "open_loop"), f"execution={cfg.execution!r}; allowed: 'ensemble', 'open_loop'")
+    need(cfg.frame_stack >= 1, f"frame_stack={cfg.frame_stack} must be >= 1")
+    need(cfg.augment_pad >= 0, f"augment_pad={cfg.augment_pad} must be >= 0")
+    need(cfg.image_size >= 8, f"image_size={cfg.image_size} must be >= 8")
     need(cfg.ensemble_weight >= 0, f"ensemble_weight={cfg.ensemble_weight} must be >= 0")
     need(cfg.demo_fraction <= 1.0, f"demo_fraction={cfg.demo_fraction} must be <= 1 (< 0 for uniform)")
     rows = cfg.buffer_size // cfg.num_envs

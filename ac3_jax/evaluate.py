@@ -12,11 +12,12 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from ac3_jax import ensemble
+from ac3_jax import ensemble, framestack
 
 
-def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_len: int
-                   ) -> Callable[[Any, Any, jax.Array], dict]:
+def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_len: int,
+                   frame_stack: int = 0) -> Callable[[Any, Any, jax.Array], dict]:
+    """``frame_stack`` > 0: pixel mode, the actor sees that many frames on the channel axis."""
     n = benv.num_envs
     horizon = benv.env.max_episode_steps
 
@@ -27,9 +28,15 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
         success = jnp.zeros((n,), bool)
         length = jnp.zeros((n,), jnp.int32)
 
+        frames = framestack.init(state.obs["pixels"], frame_stack) if frame_stack else None
+
         def body(carry, _):
-            state, ens, finished, success, length = carry
-            chunk = agent.act(actor_params, obs_norm(state.obs), key, explore=False)
+            state, ens, finished, success, length, frames = carry
+            obs = obs_norm(state.obs)
+            if frame_stack:
+                frames = framestack.push(frames, state.obs["pixels"], state.step == 0)
+                obs = {**obs, "pixels": framestack.to_channels(frames.frames)}
+            chunk = agent.act(actor_params, obs, key, explore=False)
             ens = ensemble.reset(ens, state.step == 0)
             ens, action = ensemble.act(ens, chunk, execution, ensemble_weight)
             state, ep = benv.step(state, action)
@@ -37,10 +44,10 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
             success = jnp.where(first, ep.success, success)
             length = jnp.where(first, ep.length, length)
             finished = jnp.logical_or(finished, ep.done)
-            return (state, ens, finished, success, length), None
+            return (state, ens, finished, success, length, frames), None
 
-        (state, ens, finished, success, length), _ = jax.lax.scan(
-            body, (state, ens, finished, success, length), None, length=horizon
+        (state, ens, finished, success, length, frames), _ = jax.lax.scan(
+            body, (state, ens, finished, success, length, frames), None, length=horizon
         )
         return {
             "eval/success_rate": success.mean(),

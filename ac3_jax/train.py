@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ac3_jax import ensemble, goal, replay, targets
+from ac3_jax import augment, ensemble, framestack, goal, replay, targets
 from ac3_jax.agent import Agent, AgentState, ObsNorm, obs_norm_from_demos
 from ac3_jax.checkpoint import Checkpointer
 from ac3_jax.config import TrainConfig, to_dict, validate
@@ -65,6 +65,7 @@ class TrainState:
     key: jax.Array
     env_steps: jax.Array  # int32 [] transitions collected (method=bc: always 0)
     iteration: jax.Array  # int32 []
+    frames: Any = None  # framestack.FrameStack of the envs' pixels (pixel mode only)
 
 
 def float_keys(spec: dict) -> tuple[str, ...]:
@@ -84,7 +85,10 @@ class Trainer:
         spec = self.env.observation_spec()
         self.obs_spec = spec
         self.state_keys = float_keys(spec)
-        self.frame_stack: dict[str, int] = {}
+        self.pixels = cfg.obs == "pixels"
+        if self.pixels and "pixels" not in spec:
+            raise ValueError(f"obs='pixels' but the env's observation has no 'pixels' key: {list(spec)}")
+        self.frame_stack = (("pixels", cfg.frame_stack),) if self.pixels else ()
         A = self.env.action_size
         if demos.actions.shape[-1] != A:
             raise ValueError(f"demos have action size {demos.actions.shape[-1]}, env {A}")
@@ -95,7 +99,7 @@ class Trainer:
         self.rows = cfg.buffer_size // cfg.num_envs
         self.evaluator = make_evaluator(
             make_batch_env(cfg.eval_episodes), self.agent, cfg.execution, cfg.ensemble_weight,
-            cfg.agent.chunk_len,
+            cfg.agent.chunk_len, cfg.frame_stack if self.pixels else 0,
         )
         self._iteration = jax.jit(self._iteration_impl, donate_argnums=(0,))
         self.trace_count = 0  # incremented when the iteration is (re)traced
@@ -117,9 +121,9 @@ class Trainer:
         obs_norm = obs_norm_from_demos(flat, jnp.asarray(valid), self.state_keys)
 
         example = {k: jnp.zeros((1,) + v.shape, v.dtype) for k, v in self.obs_spec.items()}
-        agent_state = self.agent.init(k_agent, example)
+        agent_state = self.agent.init(k_agent, self.policy_obs(example, None))
         info = {}
-        goal_params = self.agent.goal_net.init(k_gnet, example)["params"]
+        goal_params = self.agent.goal_net.init(k_gnet, example)["params"]  # single frames
         use_goal = cfg.method == "ac3" and cfg.reward.shaping != "none"
         if use_goal:
             t0 = time.time()
@@ -136,7 +140,7 @@ class Trainer:
         const = Constants(demos=demo_store, obs_norm=obs_norm, goal_params=goal_params, goal_bank=bank)
 
         online = replay.init_storage(self.obs_spec, self.env.action_size, self.rows, cfg.num_envs)
-        env_state = self.benv.reset(k_env)
+        env_state = jax.jit(self.benv.reset)(k_env)  # eager MJX reset would dispatch op by op
         ts = TrainState(
             agent=agent_state,
             online=online,
@@ -146,8 +150,18 @@ class Trainer:
             key=k_train,
             env_steps=jnp.zeros((), jnp.int32),
             iteration=jnp.zeros((), jnp.int32),
+            frames=framestack.init(env_state.obs["pixels"], cfg.frame_stack) if self.pixels else None,
         )
         return ts, const, info
+
+    def policy_obs(self, obs, frames):
+        """What the actor and critics see: pixel frames stacked on the channel axis
+        ([B, cams, H, W, 3F]); ``frames`` is a FrameStack, or None to repeat the current frame."""
+        if not self.pixels:
+            return obs
+        stacked = (frames.frames if frames is not None
+                   else jnp.repeat(obs["pixels"][:, None], self.cfg.frame_stack, axis=1))
+        return {**obs, "pixels": framestack.to_channels(stacked)}
 
     def goal_apply(self, params, obs):
         return self.agent.goal_net.apply({"params": params}, obs)
@@ -159,7 +173,10 @@ class Trainer:
         es = ts.env_state
         obs = es.obs
         nobs = const.obs_norm(obs)
-        chunk = self.agent.act(ts.agent.actor, nobs, k_act, explore=True)
+        frames = ts.frames
+        if self.pixels:
+            frames = framestack.push(frames, obs["pixels"], es.step == 0)
+        chunk = self.agent.act(ts.agent.actor, self.policy_obs(nobs, frames), k_act, explore=True)
         ens = ensemble.reset(ts.ensemble, es.step == 0)
         ens, action = ensemble.act(ens, chunk, cfg.execution, cfg.ensemble_weight)
         if cfg.reward.shaping != "none":
@@ -194,7 +211,7 @@ class Trainer:
         }
         ts = ts.replace(
             online=online, env_state=new_es, ensemble=ens, episode_id=episode_id, key=key,
-            env_steps=ts.env_steps + B,
+            env_steps=ts.env_steps + B, frames=frames,
         )
         return ts, m
 
@@ -217,7 +234,15 @@ class Trainer:
                 success_only_fraction=0.5 if cfg.merged_batch else None,
                 frame_stack=self.frame_stack, tables=tables,
             )
-        return batch.replace(obs=const.obs_norm(batch.obs), next_obs=const.obs_norm(batch.next_obs))
+        obs, next_obs = const.obs_norm(batch.obs), const.obs_norm(batch.next_obs)
+        if self.pixels:
+            k_o, k_n = jax.random.split(jax.random.fold_in(key, 1))
+            obs = {**obs, "pixels": framestack.to_channels(obs["pixels"])}
+            next_obs = {**next_obs, "pixels": framestack.to_channels(next_obs["pixels"])}
+            if cfg.augment_pad > 0:  # DrQ RandomShift on s_t and s_{t+n}
+                obs["pixels"] = augment.random_shift(k_o, obs["pixels"], cfg.augment_pad)
+                next_obs["pixels"] = augment.random_shift(k_n, next_obs["pixels"], cfg.augment_pad)
+        return batch.replace(obs=obs, next_obs=next_obs)
 
     def _update_step(self, ts: TrainState, const: Constants, tables=None):
         key, k_s, k_u = jax.random.split(ts.key, 3)
@@ -256,6 +281,12 @@ class Trainer:
 
     def iteration(self, ts: TrainState, const: Constants):
         return self._iteration(ts, const)
+
+    @property
+    def compile_count(self) -> int:
+        """Executables compiled for the iteration (a retrace-free recompilation, e.g. from inputs
+        of another sharding or layout, counts too)."""
+        return self._iteration._cache_size()
 
     def evaluate(self, ts: TrainState, const: Constants, key: jax.Array) -> dict:
         return self.evaluator(ts.agent.actor, const.obs_norm, key)
@@ -384,6 +415,7 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         "wall_s": time.time() - t0, "final_success_rate": last_eval.get("eval/success_rate"),
         "success_last3_mean": float(np.mean(last3)) if last3 else None,
         "device": jax.devices()[0].device_kind, "retraces": trainer.trace_count,
+        "compiles": trainer.compile_count,
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
@@ -427,7 +459,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     validate(cfg, tuple(TASKS))
     env_opts = dict(cfg.env_options)
-    env = make(cfg.task, obs=cfg.obs, **env_opts)
+    if cfg.obs == "pixels":
+        env_opts.update(obs="pixels", image_size=cfg.image_size)
+    env = make(cfg.task, **env_opts)
     demos = demo_store.load_or_generate(cfg.task, cfg.num_demos, cfg.demo_path or None, seed=0,
                                         env_options=env_opts)
     arrays = DemoArrays(**demo_store.to_padded_arrays(demos))

@@ -68,6 +68,20 @@ class Env:
     def step(self, state: State, action: jax.Array) -> State:
         raise NotImplementedError
 
+    # ---- split observation (optional) ------------------------------------------------------
+    # ``reset(key) == render_obs(reset_unrendered(key))`` and likewise for ``step``. An env with
+    # an expensive observation (pixels) overrides all four so that BatchEnv, whose auto-reset
+    # select evaluates both the reset and the step branch under vmap, renders once per env and
+    # call (after the select) instead of once per branch. The defaults do no splitting.
+    def reset_unrendered(self, key: jax.Array) -> State:
+        return self.reset(key)
+
+    def step_unrendered(self, state: State, action: jax.Array) -> State:
+        return self.step(state, action)
+
+    def render_obs(self, state: State) -> State:
+        return state
+
     # ---- derived helpers -------------------------------------------------------------------
     def observation_spec(self) -> dict[str, jax.ShapeDtypeStruct]:
         """Shapes and dtypes of ``State.obs`` for one env (via ``jax.eval_shape``; no compute)."""
@@ -170,10 +184,11 @@ class BatchEnv:
         def one(s: State, a: jax.Array) -> State:
             def do_reset(s):
                 k_next, k_reset = jax.random.split(s.key)
-                fresh = self.env.reset(k_reset)
+                fresh = self.env.reset_unrendered(k_reset)
                 return fresh.replace(key=k_next)
 
-            return jax.lax.cond(s.done, do_reset, lambda s: self.env.step(s, a), s)
+            s = jax.lax.cond(s.done, do_reset, lambda s: self.env.step_unrendered(s, a), s)
+            return self.env.render_obs(s)  # pixels: rendered once, for the branch taken
 
         new = jax.vmap(one)(state, action)
         just_done = jnp.logical_and(new.done, ~state.done)

@@ -54,7 +54,8 @@ def load_or_generate(task: str, num_demos: int, path: str | None = None, seed: i
                      env_options: dict[str, Any] | None = None, verbose: bool = True
                      ) -> list[demo_lib.Demo]:
     env_options = dict(env_options or {})
-    env_options.pop("obs", None)
+    if env_options.get("obs") == "state":
+        env_options.pop("obs")  # the default: state demos share demos/<task>.npz
     path = path or default_path(task, env_options)
     if os.path.exists(path):
         demos = demo_lib.load(path, task=task)

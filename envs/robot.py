@@ -92,8 +92,14 @@ ROBOT_RGBA = "0.75 0.77 0.8 1"
 DARK_RGBA = "0.2 0.22 0.25 1"
 PAD_RGBA = "0.1 0.5 0.9 1"
 HEAD_CAM_TILT = 0.6  # rad below horizontal
-WRIST_CAM_POS = (FOREARM - 0.03, 0.0, 0.1)  # in the elbow (forearm) frame
-WRIST_CAM_TILT = 0.55
+# Wrist cameras, in the elbow (forearm) frame: 1 cm past the wrist joint and 13 cm above the
+# forearm axis, looking forward 43 deg down, so the hand's back is a thin strip at the bottom of
+# the image and the top pad, what lies between the jaws and the scene ahead fill the rest (at
+# 3 cm behind the wrist, 10 cm up, 32 deg, fovy 60 the hand box covered ~45% of the image).
+WRIST_CAM_POS = (FOREARM + 0.01, 0.0, 0.13)
+WRIST_CAM_TILT = 0.75  # rad below the forearm axis
+WRIST_CAM_FOVY = 70.0
+HEAD_CAM_FOVY = 60.0
 
 
 def _v(x: Sequence[float]) -> str:
@@ -140,7 +146,7 @@ def _arm_xml(side: str) -> str:
               <joint name="{j['elbow']}" type="hinge" axis="0 -1 0" range="{_v(rng[3])}" {nd(3)}/>
               <geom type="sphere" size="0.038" material="robot_dark" mass="0.2"/>
               <geom name="{side}_forearm" type="capsule" fromto="0.03 0 0 {FOREARM - 0.03} 0 0" size="0.03" material="robot_mat" mass="0.7"/>
-              <camera name="{side}_wrist" pos="{_v(WRIST_CAM_POS)}" fovy="60" xyaxes="0 -1 0 {sy:.5f} 0 {cy:.5f}"/>
+              <camera name="{side}_wrist" pos="{_v(WRIST_CAM_POS)}" fovy="{WRIST_CAM_FOVY:g}" xyaxes="0 -1 0 {sy:.5f} 0 {cy:.5f}"/>
               <body name="{side}_wrist_link" pos="{FOREARM} 0 0" gravcomp="1">
                 <joint name="{j['wrist_roll']}" type="hinge" axis="1 0 0" range="{_v(rng[4])}" {nd(4)}/>
                 <site name="{side}_wrist" pos="0 0 0" size="0.01" rgba="1 0.5 0 0.5"/>
@@ -183,7 +189,7 @@ def robot_mjcf() -> RobotMJCF:
         <geom name="legs" type="capsule" fromto="0 0 -0.06 0 0 -0.3" size="0.06" material="robot_dark" mass="1"/>
         <geom name="torso" type="box" pos="0 0 0.24" size="0.09 0.15 0.18" material="robot_mat" mass="10"/>
         <geom name="head_geom" type="sphere" pos="0 0 0.56" size="0.09" material="robot_mat" mass="2"/>
-        <camera name="head" pos="0.09 0 0.56" fovy="60" xyaxes="0 -1 0 {sy:.5f} 0 {cy:.5f}"/>
+        <camera name="head" pos="0.09 0 0.56" fovy="{HEAD_CAM_FOVY:g}" xyaxes="0 -1 0 {sy:.5f} 0 {cy:.5f}"/>
         <site name="head_site" pos="0.09 0 0.56" size="0.01"/>
         {_arm_xml("left")}
         {_arm_xml("right")}

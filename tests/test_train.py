@@ -38,6 +38,7 @@ def test_iteration_does_not_retrace(probe, tmp_path):
         ts, m = tr.iteration(ts, const)
     jax.block_until_ready(m)
     assert tr.trace_count == 1
+    assert tr.compile_count == 1  # no silent recompilation either (e.g. from eager-made inputs)
     assert int(ts.env_steps) == 3 * 4 * 2 and int(ts.agent.updates) == 3 * 4
     assert all(np.isfinite(np.asarray(v)).all() for v in m.values())
 
@@ -170,6 +171,31 @@ def test_make_train_smoke(tmp_path):
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["task"] == "probe_countdown" and summary["retraces"] == 1
+    assert summary["compiles"] == 1
     for f in ("metrics.jsonl", "train.csv", "eval.csv", "config.json"):
         assert (run_dir / f).exists(), f
     assert any((run_dir / "tb").iterdir())
+
+
+def test_pixel_training_smoke(tmp_path):
+    """Pixel mode end to end on the probe's 8×8 camera: frame stacking at acting and sampling
+    time, RandomShift, the multi-view CNN in actor, critics and goal net; finite metrics."""
+    from envs.core import BatchEnv
+    from envs.demo_store import _probe_demos, to_padded_arrays
+    from envs.tasks.probe import ProbeCountdown
+    from ac3_jax.train import DemoArrays
+
+    env = ProbeCountdown(length=6, obs="pixels")
+    demos = DemoArrays(**to_padded_arrays(_probe_demos(2, 0, {"length": 6, "obs": "pixels"})))
+    assert demos.obs["pixels"].dtype == np.uint8 and demos.obs["pixels"].shape[2:] == (1, 8, 8, 3)
+    cfg = tiny_config(tmp_path, obs="pixels", frame_stack=3, augment_pad=1, total_env_steps=16)
+    tr = Trainer(cfg, lambda n: BatchEnv(env, n), demos)
+    ts, const, _ = tr.init(jax.random.PRNGKey(0))
+    # The actor's first conv sees 3 frames x 3 colours.
+    assert ts.agent.actor["encoder"]["views"]["conv0"]["kernel"].shape[-2] == 9
+    for _ in range(2):
+        ts, m = tr.iteration(ts, const)
+    assert tr.compile_count == 1
+    assert all(np.isfinite(np.asarray(v)).all() for v in m.values())
+    ev = tr.evaluate(ts, const, jax.random.PRNGKey(1))
+    assert float(ev["eval/success_rate"]) == 1.0  # every probe episode succeeds

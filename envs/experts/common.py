@@ -36,6 +36,15 @@ def smooth_waypoints(t: jax.Array, times: jax.Array, values: jax.Array) -> jax.A
     return jnp.where(t <= times[0], values[0], jnp.where(t >= times[-1], values[-1], out))
 
 
+def privileged_obs(env: Env, state: State) -> jax.Array:
+    """The task's privileged observation of ``state``: ``state.obs["privileged"]`` in state mode;
+    in pixel mode (no such key) the same values recomputed from ``state.data``, so an expert plans
+    the same episode in either mode."""
+    if "privileged" in state.obs:
+        return state.obs["privileged"]
+    return jnp.nan_to_num(env.privileged(state.data).astype(jnp.float32))
+
+
 def rot_z(yaw: jax.Array) -> jax.Array:
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from envs import robot
-from envs.experts.common import smooth_waypoints
+from envs.experts.common import privileged_obs, smooth_waypoints
 from envs.tasks.reach_target_dual import ReachTargetDual
 
 
@@ -24,7 +24,7 @@ class ReachTargetDualExpert:
     def init(self, key: jax.Array, state):
         ks = jax.random.split(key, 10)
         u = lambda k, lo, hi, shape=(): jax.random.uniform(k, shape, minval=lo, maxval=hi)  # noqa: E731
-        priv = state.obs["privileged"]
+        priv = privileged_obs(self.env, state)
         targets = priv[0:6].reshape(2, 3)
         mean = targets.mean(0)
         reach = u(ks[0], 0.26, 0.36)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import robot
-from envs.experts.common import rot_z, smooth_waypoints
+from envs.experts.common import privileged_obs, rot_z, smooth_waypoints
 from envs.tasks import saucepan_to_hob as task
 
 # phase durations at speed 1 (control steps at 20 Hz)
@@ -58,7 +58,7 @@ class SaucepanToHobExpert:
     def init(self, key: jax.Array, state):
         ks = list(jax.random.split(key, 16))
         u = lambda k, lo, hi, shape=(): jax.random.uniform(k, shape, minval=lo, maxval=hi)  # noqa: E731
-        priv = state.obs["privileged"]
+        priv = privileged_obs(self.env, state)
         pan = priv[0:3]
         xaxis = priv[3:6]
         yaw = jnp.arctan2(xaxis[1], xaxis[0])

@@ -3,7 +3,8 @@
 ``probe_countdown``: an episode lasts exactly ``length`` steps whatever the actions; the last
 transition succeeds (reward 1, terminated). So for the state at episode step t,
 Q(s_t, A) = γ^(length − 1 − t) for every chunk A. Observation: proprio = [t / length],
-privileged = [1 − t / length]. Used by the trainer's tests and the ``smoke`` preset.
+privileged = [1 − t / length]. ``obs="pixels"`` replaces privileged by one 8×8 camera whose
+grey level encodes t (uint8 [1, 8, 8, 3]). Used by the trainer's tests and the ``smoke`` preset.
 """
 
 from __future__ import annotations
@@ -18,11 +19,13 @@ class ProbeCountdown(Env):
     name = "probe_countdown"
     control_hz = 50.0
 
-    def __init__(self, length: int = 8, action_size: int = 2, obs: str = "state"):
+    def __init__(self, length: int = 8, action_size: int = 2, obs: str = "state", image_size: int = 8):
         if length < 1:
             raise ValueError(f"length={length} must be >= 1")
-        if obs != "state":
-            raise ValueError(f"obs={obs!r}; probe_countdown supports only 'state'")
+        if obs not in ("state", "pixels"):
+            raise ValueError(f"obs={obs!r}; allowed: 'state', 'pixels'")
+        self.obs_mode = obs
+        self.image_size = image_size
         self.max_episode_steps = length + 1  # never truncates before the success step
         self.length = length
         self._action_size = action_size
@@ -33,6 +36,10 @@ class ProbeCountdown(Env):
 
     def _obs(self, t: jax.Array) -> dict[str, jax.Array]:
         f = t.astype(jnp.float32) / self.length
+        if self.obs_mode == "pixels":
+            s = self.image_size
+            img = jnp.full((1, s, s, 3), jnp.round(255.0 * f), jnp.float32).astype(jnp.uint8)
+            return {"proprio": f[None], "pixels": img}
         return {"proprio": f[None], "privileged": (1.0 - f)[None]}
 
     def reset(self, key: jax.Array) -> State:

@@ -79,6 +79,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=4, help="timed full iterations")
     ap.add_argument("--small", action="store_true", help="tiny networks (CPU check)")
+    ap.add_argument("--no-iteration", action="store_true", help="update-only numbers")
+    ap.add_argument("--goal-epochs", type=int, default=0,
+                    help="> 0: goal-net pre-training of 1 resample x this many epochs (faster set-up)")
     ap.add_argument("--env-options", default="{}", help="JSON dict for envs.make")
     ap.add_argument("--out", default=str(ROOT / "experiments/results/train_throughput.json"))
     args = ap.parse_args()
@@ -107,8 +110,13 @@ def main():
         results["update_only"].append(row)
         dump(results, args.out)
 
+    if args.no_iteration:
+        return
     # Full iteration of the preset (collect E x num_envs + U updates, anchor rewards on).
-    cfg, env, arrays, mk = build(args.task, args.preset, small, env_options)
+    ov = dict(small)
+    if args.goal_epochs > 0:
+        ov["reward"] = RewardConfig(goal_resamples=1, goal_epochs=args.goal_epochs)
+    cfg, env, arrays, mk = build(args.task, args.preset, ov, env_options)
     tr = Trainer(cfg, mk, arrays)
     t0 = time.perf_counter()
     ts, const, info = tr.init(jax.random.PRNGKey(0))
@@ -129,7 +137,7 @@ def main():
         "compile_s": compile_s, "seconds_per_iteration": dt / args.iterations,
         "env_steps_per_s": args.iterations * cfg.transitions_per_iter / dt,
         "updates_per_s": args.iterations * cfg.updates_per_iter / dt,
-        "retraces": tr.trace_count,
+        "retraces": tr.trace_count, "compiles": tr.compile_count,
     }
     dump(results, args.out)
     # Collect-only cost: the same iteration with no updates.
