@@ -117,6 +117,9 @@ class TrainConfig:
     """Camera resolution in pixel mode (passed to envs.make)."""
     eval_every: int = 10_000
     eval_episodes: int = 25
+    video_episodes: int = 0
+    """Episodes recorded as GIFs (cameras at video_size) at the final evaluation; 0: none."""
+    video_size: int = 256
     checkpoint_every: int = 50_000
     log_every: int = 2_000
     q_stats_every: int = 2_000
@@ -176,6 +179,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
         v = getattr(cfg, name)
         need(v > 0, f"{name}={v} must be > 0")
     need(cfg.execution in ("ensemble", "open_loop"), f"execution={cfg.execution!r}; allowed: 'ensemble', 'open_loop'")
+    need(cfg.video_episodes >= 0, f"video_episodes={cfg.video_episodes} must be >= 0")
+    need(cfg.video_size >= 8, f"video_size={cfg.video_size} must be >= 8")
     need(cfg.frame_stack >= 1, f"frame_stack={cfg.frame_stack} must be >= 1")
     need(cfg.augment_pad >= 0, f"augment_pad={cfg.augment_pad} must be >= 0")
     need(cfg.image_size >= 8, f"image_size={cfg.image_size} must be >= 8")

@@ -16,8 +16,10 @@ from ac3_jax import ensemble, framestack
 
 
 def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_len: int,
-                   frame_stack: int = 0) -> Callable[[Any, Any, jax.Array], dict]:
-    """``frame_stack`` > 0: pixel mode, the actor sees that many frames on the channel axis."""
+                   frame_stack: int = 0, record: bool = False) -> Callable[[Any, Any, jax.Array], dict]:
+    """``frame_stack`` > 0: pixel mode, the actor sees that many frames on the channel axis.
+    ``record``: also return the env data of every step under "trajectory" ([T, N, ...]; for
+    videos) and the first-episode mask under "finished_by" ([T, N])."""
     n = benv.num_envs
     horizon = benv.env.max_episode_steps
 
@@ -39,17 +41,22 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
             chunk = agent.act(actor_params, obs, key, explore=False)
             ens = ensemble.reset(ens, state.step == 0)
             ens, action = ensemble.act(ens, chunk, execution, ensemble_weight)
+            out = (state.data, finished) if record else None  # the state this step acts from
             state, ep = benv.step(state, action)
             first = jnp.logical_and(ep.done, ~finished)
             success = jnp.where(first, ep.success, success)
             length = jnp.where(first, ep.length, length)
             finished = jnp.logical_or(finished, ep.done)
-            return (state, ens, finished, success, length, frames), None
+            return (state, ens, finished, success, length, frames), out
 
-        (state, ens, finished, success, length, frames), _ = jax.lax.scan(
+        (state, ens, finished, success, length, frames), traj = jax.lax.scan(
             body, (state, ens, finished, success, length, frames), None, length=horizon
         )
-        return {
+        extra = {}
+        if record:
+            data, fin = traj  # env data before each step's action (t = 0: the reset state)
+            extra = {"trajectory": data, "finished_by": fin}
+        return extra | {
             "eval/success_rate": success.mean(),
             "eval/episode_length": jnp.where(finished, length, horizon).mean(),
             "eval/finished_frac": finished.mean(),

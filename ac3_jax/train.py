@@ -291,6 +291,17 @@ class Trainer:
     def evaluate(self, ts: TrainState, const: Constants, key: jax.Array) -> dict:
         return self.evaluator(ts.agent.actor, const.obs_norm, key)
 
+    def record(self, ts: TrainState, const: Constants, key: jax.Array, make_batch_env) -> dict:
+        """Evaluation episodes with their per-step env data (for videos); built on first use."""
+        if not hasattr(self, "_recorder"):
+            cfg = self.cfg
+            self._recorder = make_evaluator(
+                make_batch_env(cfg.video_episodes), self.agent, cfg.execution,
+                cfg.ensemble_weight, cfg.agent.chunk_len, cfg.frame_stack if self.pixels else 0,
+                record=True,
+            )
+        return self._recorder(ts.agent.actor, const.obs_norm, key)
+
 
 # ---- the host loop -------------------------------------------------------------------------
 def _progress(enabled: bool, total: int):
@@ -305,8 +316,12 @@ def _progress(enabled: bool, total: int):
 
 
 def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArrays,
-          log: Callable[[str], None] = print) -> dict:
-    """Runs (or resumes) one training run; returns a summary dict (also written as summary.json)."""
+          log: Callable[[str], None] = print,
+          write_video: Callable[[Any, Any, Path], None] | None = None) -> dict:
+    """Runs (or resumes) one training run; returns a summary dict (also written as summary.json).
+
+    ``write_video(trajectory, finished_by, path)``: with ``cfg.video_episodes > 0`` it is called
+    after the final evaluation with the recorded episodes' env data ([T, N, ...])."""
     trainer = Trainer(cfg, make_batch_env, demos)
     run_dir = cfg.resolved_run_dir()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -406,6 +421,12 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
             next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     if bar is not None:
         bar.close()
+    if cfg.video_episodes > 0 and write_video is not None:
+        rec = jax.device_get(trainer.record(ts, const, jax.random.fold_in(k_eval, -1), make_batch_env))
+        video_dir = run_dir / "videos"
+        video_dir.mkdir(exist_ok=True)
+        write_video(rec["trajectory"], rec["finished_by"], video_dir / f"eval_step{step}.gif")
+        log(f"wrote {video_dir}/eval_step{step}.gif")
     ckpt.close()
     writer.close()
     last3 = [e["eval/success_rate"] for e in eval_hist[-3:]]
@@ -467,9 +488,29 @@ def main(argv: list[str] | None = None) -> dict:
     arrays = DemoArrays(**demo_store.to_padded_arrays(demos))
     print(f"task={cfg.task} method={cfg.method} obs={cfg.obs} preset={cfg.preset} "
           f"device={jax.devices()[0].device_kind} demos={len(arrays.lengths)}")
-    summary = train(cfg, lambda n: BatchEnv(env, n), arrays)
+    summary = train(cfg, lambda n: BatchEnv(env, n), arrays,
+                    write_video=lambda traj, fin, path: write_eval_gif(env, traj, fin, path, cfg.video_size))
     print(json.dumps(summary, indent=2))
     return summary
+
+
+def write_eval_gif(env, trajectory, finished_by, path: Path, size: int, fps: int = 20) -> None:
+    """One GIF per call: the recorded episodes side by side (rows), each row the env's cameras
+    at ``size``; an episode's frames stop changing once it has ended."""
+    import imageio.v2 as imageio
+
+    from envs.views import render_views
+
+    T = int(np.asarray(finished_by).shape[0])
+    active = ~np.asarray(finished_by)  # [T, N]
+    last_t = max(1, int(active.any(axis=1).sum()))
+    frames = []
+    for t in range(min(T, last_t + 1)):
+        data_t = jax.tree.map(lambda x: x[t], trajectory)
+        views = render_views(env, data_t, size=size)  # [N, cams, S, S, 3]
+        rows = [np.concatenate(list(v), axis=1) for v in views]
+        frames.append(np.concatenate(rows, axis=0))
+    imageio.mimsave(str(path), frames, duration=1.0 / fps, loop=0)
 
 
 if __name__ == "__main__":
