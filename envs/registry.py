@@ -37,7 +37,8 @@ MJX_TASKS: tuple[str, ...] = ("reach_target_dual", "saucepan_to_hob")  # robot t
 def make(name: str, **options: Any) -> Env:
     """Build task ``name`` (one of :data:`TASKS`).
 
-    Options (MJX tasks): ``obs`` ("state"; "pixels" comes with envs/cameras.py),
+    Options (MJX tasks): ``obs`` ("state" or "pixels"), ``camera_names`` (pixel cameras,
+    default ("head", "left_wrist", "right_wrist")), ``image_size`` (pixels, int >= 8, default 84),
     ``substeps`` (physics steps per control step), ``timestep`` (physics step, s).
     Unknown names and bad option values raise ValueError.
     """

@@ -186,8 +186,7 @@ def test_unknown_task_and_bad_options():
     for name in envs.MJX_TASKS:
         with pytest.raises(ValueError, match="'obs'.*'state'.*'pixels'"):
             envs.make(name, obs="rgb")
-        with pytest.raises(NotImplementedError, match="pixels mode comes with envs/cameras.py"):
-            envs.make(name, obs="pixels")
+        assert envs.make(name, obs="pixels", image_size=8).obs_mode == "pixels"  # tests/test_pixels.py
         with pytest.raises(ValueError, match="'substeps'"):
             envs.make(name, substeps=0)
         with pytest.raises(ValueError, match="'substeps'"):
