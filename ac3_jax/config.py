@@ -122,7 +122,9 @@ class TrainConfig:
     video_size: int = 256
     checkpoint_every: int = 50_000
     log_every: int = 2_000
-    q_stats_every: int = 2_000
+    """Env steps (method=bc: updates) between train rows; each row carries the window's mean
+    losses and Q statistics (target-Q max: the window's max) and the critic's head/tail
+    action-gradient norms."""
     run_dir: str = ""
     """Run folder; empty: runs/<task>-<method>-s<seed>."""
     resume: bool = False
@@ -175,7 +177,7 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
                  "max_checkpoints"):
         v = getattr(cfg, name)
         need(v >= 1, f"{name}={v} must be >= 1")
-    for name in ("total_env_steps", "eval_every", "checkpoint_every", "log_every", "q_stats_every"):
+    for name in ("total_env_steps", "eval_every", "checkpoint_every", "log_every"):
         v = getattr(cfg, name)
         need(v > 0, f"{name}={v} must be > 0")
     need(cfg.execution in ("ensemble", "open_loop"), f"execution={cfg.execution!r}; allowed: 'ensemble', 'open_loop'")

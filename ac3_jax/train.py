@@ -380,8 +380,8 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         ts, m = trainer.iteration(ts, const)
         step += per_iter
         m = to_python(jax.device_get(m))
-        for k, v in m.items():
-            acc[k] = acc.get(k, 0.0) + v
+        for k, v in m.items():  # window mean, but a window max for the *_max metrics
+            acc[k] = max(acc.get(k, -np.inf), v) if k.endswith("_max") else acc.get(k, 0.0) + v
         n_acc += 1
         if bar is not None:
             bar.update(per_iter)
@@ -389,7 +389,8 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
             now = time.time()
             dt = max(now - t_log, 1e-9)
             upd = int(ts.agent.updates)
-            row = {k: v / n_acc for k, v in acc.items() if not k.startswith("env/")}
+            row = {k: (v if k.endswith("_max") else v / n_acc) for k, v in acc.items()
+                   if not k.startswith("env/")}
             if "env/episodes" in acc:
                 eps = acc["env/episodes"]
                 row["train/episodes"] = eps

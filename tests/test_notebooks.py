@@ -1,0 +1,176 @@
+"""Diagnostics notebooks: a smoke run on probe_countdown, then q_diagnostics and compare_runs
+executed top to bottom with nbclient (through experiments/notebooks/run_notebook.py); the figures
+and the JSON summaries exist and hold finite numbers. Also: the .ipynb files match their
+percent-format twins, parameter injection, the return bound and the explosion flag."""
+
+import importlib.util
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+NB_DIR = ROOT / "experiments" / "notebooks"
+
+Q_FIGS = ["target_q.png", "td_error.png", "grad_head_tail.png", "success.png",
+          "q_perturbation.png", "q_chunk_position.png", "q_along_demos.png"]
+CMP_FIGS = ["compare_target_q.png", "compare_eval_success.png", "compare_grad_ratio.png",
+            "compare_td_abs.png"]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"_nb_{name}", NB_DIR / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+runner = _load("run_notebook")
+qdiag = _load("qdiag")
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    from ac3_jax.train import main
+
+    run_dir = tmp_path_factory.mktemp("nb") / "run"
+    main(["--task", "probe_countdown", "--preset", "smoke", "--run-dir", str(run_dir)])
+    assert (run_dir / "checkpoints").is_dir()
+    return run_dir
+
+
+@pytest.fixture
+def kernel_env(monkeypatch):
+    """The kernel inherits the environment: CPU JAX, and the repo root for the helpers."""
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    monkeypatch.setenv("AC3_JAX_ROOT", str(ROOT))
+
+
+def _is_png(path: Path) -> bool:
+    return path.stat().st_size > 1000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+# ---- fast checks -------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", runner.NOTEBOOKS)
+def test_ipynb_matches_py_twin(name):
+    import nbformat
+
+    stored = nbformat.read(NB_DIR / f"{name}.ipynb", as_version=4)
+    built = runner.py_to_notebook(NB_DIR / f"{name}.py")
+    assert [(c.cell_type, c.source) for c in stored.cells] == \
+        [(c.cell_type, c.source) for c in built.cells], \
+        f"{name}.ipynb is out of date: run `python experiments/notebooks/run_notebook.py --build`"
+    params = [c for c in stored.cells if "parameters" in c.metadata.get("tags", [])]
+    assert len(params) == 1
+    assert all(not c.get("outputs") for c in stored.cells if c.cell_type == "code")
+
+
+def test_parameter_injection():
+    import nbformat
+
+    nb = nbformat.read(NB_DIR / "q_diagnostics.ipynb", as_version=4)
+    assert runner.parse_param("run_dir=runs/x") == ("run_dir", "runs/x")
+    assert runner.parse_param("max_states=16") == ("max_states", 16)
+    assert runner.parse_param("out_dir=None") == ("out_dir", None)
+    assert runner.parse_param('run_dirs=["a", "b"]') == ("run_dirs", ["a", "b"])
+    new = runner.inject_parameters(nb, {"run_dir": "runs/x", "max_states": 16})
+    cell = next(c for c in new.cells if "parameters" in c.metadata.get("tags", []))
+    ns = {}
+    exec(cell.source, ns)
+    assert ns["run_dir"] == "runs/x" and ns["max_states"] == 16 and ns["out_dir"] is None
+    with pytest.raises(ValueError, match="unknown parameter"):
+        runner.inject_parameters(nb, {"run_dri": "x"})
+
+
+def test_return_bound_and_explosion_flag():
+    import dataclasses
+
+    from ac3_jax.config import TrainConfig
+
+    cfg = TrainConfig()
+    b = qdiag.return_bounds(cfg)  # constant shaping, a = 0.1, γ = 0.99, K = 16
+    assert b["r_max"] == 1.0 and b["bound"] == pytest.approx(100.0)
+    assert b["tight_bound"] == pytest.approx(1 + 0.1 / (1 - 0.99**16))
+    big = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, bonus=2.0))
+    assert qdiag.return_bounds(big)["bound"] == pytest.approx(200.0)
+    pure = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, shaping="none", bonus=5.0))
+    assert qdiag.return_bounds(pure)["r_max"] == 1.0 and qdiag.return_bounds(pure)["tight_bound"] == 1.0
+
+    steps = np.array([8, 16, 24, 32])
+    e = qdiag.explosion(steps, np.array([0.5, 1.0, np.nan, 0.9]), 100.0)
+    assert not e["exploded"] and e["first_step"] is None  # NaN alone: not logged
+    e = qdiag.explosion(steps, np.array([0.5, 150.0, np.nan, 0.9]), 100.0)
+    assert e["exploded"] and e["first_step"] == 16
+    e = qdiag.explosion(steps, np.array([0.5, 1.0, np.nan, 0.9]), 100.0,
+                        null=np.array([False, False, True, False]))
+    assert e["exploded"] and e["first_step"] == 24  # logged as null: non-finite
+
+
+# ---- notebooks end to end ----------------------------------------------------------------------
+def test_q_diagnostics_notebook(smoke_run, tmp_path, kernel_env):
+    out = tmp_path / "diag"
+    dest, out_dir = runner.execute_notebook(
+        "q_diagnostics", {"run_dir": str(smoke_run), "out_dir": str(out), "max_states": 16},
+        cwd=tmp_path, timeout=600)
+    assert out_dir == out.resolve() and dest == out_dir / "q_diagnostics.executed.ipynb"
+    assert dest.exists()
+    for f in Q_FIGS:
+        assert _is_png(out / f), f
+    d = json.loads((out / "diagnostics.json").read_text())
+    assert d["figures"] == sorted(Q_FIGS)
+    for k in ("bound", "tight_bound", "r_max", "gamma", "final_target_q_max", "final_target_q_mean",
+              "grad_head", "grad_tail", "grad_head_tail_ratio", "final_td_abs",
+              "final_eval_success_rate"):
+        assert _finite(d[k]), (k, d[k])
+    assert d["bound"] == pytest.approx(1 / (1 - 0.99))
+    assert d["exploded"] is False  # probe returns are ≤ 1
+    ck = d["checkpoint"]
+    assert ck["step"] == 32 and ck["num_states"] == 16
+    for k in ("q_pi_mean", "tail_head_dq_ratio_at_eps_max", "demo_q_pi_minus_return",
+              "demo_q_exec_minus_return"):
+        assert _finite(ck[k]), (k, ck[k])
+    for k in ("eps", "head_dq_abs", "tail_dq_abs", "grad_norm_per_position", "dq_abs_per_position"):
+        assert ck[k] and all(_finite(v) for v in ck[k]), k
+    assert ck["head_dq_abs"][0] == pytest.approx(0.0, abs=1e-6)
+    assert len(ck["grad_norm_per_position"]) == 4  # C = 4 in the smoke preset
+
+
+def test_compare_runs_notebook(smoke_run, tmp_path, kernel_env):
+    runs = []
+    for name, blow_up in (("a", False), ("b", True)):
+        d = tmp_path / name
+        d.mkdir()
+        shutil.copy(smoke_run / "config.json", d)
+        rows = [json.loads(l) for l in (smoke_run / "metrics.jsonl").read_text().splitlines()]
+        if blow_up:  # a diverging critic: past the bound, then non-finite (logged as null)
+            train = [r for r in rows if r["kind"] == "train"]
+            train[-2]["critic/target_q_max"] = 1e3
+            train[-1]["critic/target_q_max"] = None
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        runs.append(str(d))
+    out = tmp_path / "cmp"
+    assert runner.main(["compare_runs", "--param", f"run_dirs={runs!r}",
+                        "--param", "labels=['a', 'b']", "--param", f"out_dir={str(out)!r}"]) == 0
+    assert (out / "compare_runs.executed.ipynb").exists()
+    for f in CMP_FIGS:
+        assert _is_png(out / f), f
+    s = json.loads((out / "compare_summary.json").read_text())
+    a, b = s["runs"]
+    assert (a["label"], b["label"]) == ("a", "b")
+    for r in (a, b):
+        for k in ("bound", "max_target_q_max", "final_eval_success_rate",
+                  "grad_head_tail_ratio_last25"):
+            assert _finite(r[k]), (r["label"], k, r[k])
+    assert a["exploded"] is False and b["exploded"] is True
+    assert b["first_explosion_step"] == sorted(
+        json.loads(l)["step"] for l in (smoke_run / "metrics.jsonl").read_text().splitlines()
+        if json.loads(l)["kind"] == "train")[-2]
