@@ -5,8 +5,13 @@ TASK    ?= saucepan_to_hob
 SEED    ?= 0
 PRESET  ?=
 ARGS    ?=
+# experiment grids (experiments/run.py): NAME is the grid folder under experiments/results/
+NAME    ?=
+TASKS   ?= $(TASK)
+METHODS ?= ac3 bc
+SEEDS   ?= 0 1 2
 
-.PHONY: install train test demos bench clean
+.PHONY: install train test demos bench clean experiment ablation plot
 
 $(STAMP): pyproject.toml
 	python3 -m venv .venv
@@ -25,6 +30,22 @@ test: $(STAMP)
 
 demos: $(STAMP)
 	$(PY) -m envs.demos --task $(TASK) --out demos/$(TASK).npz $(ARGS)
+
+# A grid of tasks x methods x seeds into experiments/results/$(NAME)/ (+ summary.json);
+# finished runs are skipped, interrupted ones resumed. PRESET defaults to paper here.
+experiment: $(STAMP)
+	$(if $(NAME),,$(error NAME is required, e.g. make experiment NAME=main TASKS="saucepan_to_hob"))
+	$(PY) -m experiments.run --name $(NAME) --tasks $(TASKS) --methods $(METHODS) --seeds $(SEEDS) --preset $(or $(PRESET),paper) $(ARGS)
+
+# One of the paper's ablations (experiments/configs/ablations/$(NAME).json) into experiments/results/$(NAME)/.
+ablation: $(STAMP)
+	$(if $(NAME),,$(error NAME is required: one of $(basename $(notdir $(wildcard experiments/configs/ablations/*.json)))))
+	$(PY) -m experiments.run --ablation $(NAME) --tasks $(TASKS) --seeds $(SEEDS) --preset $(or $(PRESET),paper) $(ARGS)
+
+# Learning curves (curves_steps.png, curves_wallclock.png) into experiments/results/$(NAME)/.
+plot: $(STAMP)
+	$(if $(NAME),,$(error NAME is required, e.g. make plot NAME=main))
+	$(PY) -m experiments.plot --name $(NAME) $(ARGS)
 
 clean:
 	rm -rf runs .pytest_cache

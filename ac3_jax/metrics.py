@@ -72,6 +72,27 @@ class MetricsWriter:
             self._tb.close()
 
 
+def truncate_after(run_dir: Path, step: int) -> None:
+    """Drop rows logged after ``step`` from metrics.jsonl and the CSVs (on resume from the
+    checkpoint at ``step``, those rows are produced again). TensorBoard events are left as
+    they are (TensorBoard shows the later write of a step)."""
+    run_dir = Path(run_dir)
+    path = run_dir / "metrics.jsonl"
+    if path.exists():
+        keep = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= step]
+        path.write_text("".join(l + "\n" for l in keep))
+    for p in run_dir.glob("*.csv"):
+        with open(p, newline="") as f:
+            rows = list(csv.reader(f))
+        if not rows:
+            continue
+        header, body = rows[0], rows[1:]
+        i = header.index("step") if "step" in header else None
+        body = [r for r in body if i is None or int(float(r[i])) <= step]
+        with open(p, "w", newline="") as f:
+            csv.writer(f).writerows([header] + body)
+
+
 def read_jsonl(path: Path, kind: str | None = None) -> list[dict]:
     rows = [json.loads(l) for l in Path(path).read_text().splitlines() if l.strip()]
     return [r for r in rows if kind is None or r.get("kind") == kind]

@@ -29,7 +29,7 @@ from ac3_jax.agent import Agent, AgentState, ObsNorm, obs_norm_from_demos
 from ac3_jax.checkpoint import Checkpointer
 from ac3_jax.config import TrainConfig, to_dict, validate
 from ac3_jax.evaluate import make_evaluator
-from ac3_jax.metrics import MetricsWriter, to_python
+from ac3_jax.metrics import MetricsWriter, read_jsonl, to_python, truncate_after
 
 
 @struct.dataclass
@@ -338,12 +338,13 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
             if saved.get(f) != getattr(cfg, f):
                 raise ValueError(f"--resume: checkpoint has {f}={saved.get(f)!r}, config has {getattr(cfg, f)!r}")
         log(f"resumed from {ckpt.directory} at step {ckpt.latest_step()}")
+        truncate_after(run_dir, int(ckpt.latest_step()))
     elif ckpt.latest_step() is not None:
         raise ValueError(f"{run_dir} already holds checkpoints; pass --resume to continue it or "
                          "choose another --run-dir")
     (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
     writer = MetricsWriter(run_dir)
-    if info:
+    if info and not cfg.resume:
         writer.write(0, info, "setup")
 
     per_iter = cfg.updates_per_iter if cfg.method == "bc" else cfg.transitions_per_iter
@@ -361,8 +362,10 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
     acc: dict[str, float] = {}
     n_acc = 0
     t_log, step_log, upd_log = time.time(), step, int(ts.agent.updates)
-    eval_hist: list[dict] = []
-    last_eval: dict = {}
+    # On resume the evaluations before the checkpoint come back from the log (for the summary).
+    eval_hist: list[dict] = ([r for r in read_jsonl(run_dir / "metrics.jsonl", "eval")]
+                             if cfg.resume and (run_dir / "metrics.jsonl").exists() else [])
+    last_eval: dict = eval_hist[-1] if eval_hist else {}
 
     def do_eval(ts, step):
         nonlocal last_eval

@@ -82,13 +82,19 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
     train(cfg_a, mk, demos, log=lambda s: None)
     run_a = Path(cfg_a.run_dir)
     steps = sorted(int(p.name) for p in (run_a / "checkpoints").iterdir() if p.name.isdigit())
-    assert steps[-1] == 48 and 16 in steps or 32 in steps
+    assert steps[-1] == 48 and 32 in steps
     # Second run: copy A's folder, drop the final checkpoint, resume from the middle one.
     run_b = tmp_path / "b" / "run"
     shutil.copytree(run_a, run_b)
     shutil.rmtree(run_b / "checkpoints" / "48")
     cfg_b = dataclasses.replace(cfg_a, run_dir=str(run_b), resume=True)
-    train(cfg_b, mk, demos, log=lambda s: None)
+    summary_b = train(cfg_b, mk, demos, log=lambda s: None)
+    # The log is continued, not duplicated, and the summary still sees the earlier evaluations.
+    rows = [json.loads(l) for l in (run_b / "metrics.jsonl").read_text().splitlines()]
+    keys = [(r["kind"], r["step"]) for r in rows]
+    assert len(keys) == len(set(keys))
+    summary_a = json.loads((run_a / "summary.json").read_text())
+    assert summary_b["success_last3_mean"] == summary_a["success_last3_mean"]
     tr = Trainer(cfg_a, mk, demos)
     target = tr.init(jax.random.PRNGKey(0))[:2]
     la, meta = _leaves(run_a, 48, target)

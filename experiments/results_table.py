@@ -1,0 +1,142 @@
+"""Markdown results table from grid summaries (``experiments/results/<name>/summary.json``).
+
+  python experiments/results_table.py experiments/results/main/summary.json [more ...]
+  python experiments/results_table.py --readme experiments/results/main experiments/results/nC
+
+Prints one table per grid (task, method, success mean ± std over seeds, env steps, wall-clock,
+card), each followed by the command that regenerates that grid. ``--readme`` also replaces the
+block between ``<!-- results:begin -->`` and ``<!-- results:end -->`` in README.md (``--readme-path
+PATH`` for another file; the markers are added in a "## Results" section at the end if missing),
+with the command that regenerates the block itself under it. Arguments may be summary files or
+grid folders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+def _num(x: float) -> str:
+    if x is None:
+        return "–"
+    x = float(x)
+    if abs(x) >= 1e6:
+        return f"{x / 1e6:.3g}M"
+    if abs(x) >= 1e4:
+        return f"{x / 1e3:.3g}k"
+    return f"{x:.0f}"
+
+
+def _duration(mean: float | None, std: float | None) -> str:
+    if mean is None:
+        return "–"
+    scale, unit = (3600.0, "h") if mean >= 2 * 3600 else (60.0, "min") if mean >= 120 else (1.0, "s")
+    fmt = "{:.1f}" if scale > 1 else "{:.0f}"
+    out = fmt.format(mean / scale)
+    if std:
+        out += " ± " + fmt.format(std / scale)
+    return f"{out} {unit}"
+
+
+def _display(path: Path) -> str:
+    path = Path(path).resolve()
+    try:
+        return str(path.relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def load(path: str | Path) -> tuple[Path, dict]:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "summary.json"
+    if not p.exists():
+        raise FileNotFoundError(f"{p} not found (run experiments/run.py for that grid first)")
+    return p, json.loads(p.read_text())
+
+
+def rows(summary: dict) -> list[list[str]]:
+    out = []
+    for e in summary["entries"]:
+        n = len(e["seeds"])
+        if e["success_mean"] is None:
+            succ = "–"
+        else:
+            succ = f"{e['success_mean']:.3f} ± {e['success_std']:.3f} ({n} seed{'s' if n != 1 else ''})"
+        steps = _num(e["env_steps_mean"])
+        if e.get("trainer_method") == "bc" or not e["env_steps_mean"]:
+            steps = f"{steps} ({_num(e['updates_mean'])} updates)"
+        out.append([e["task"], e["method"], succ, steps,
+                    _duration(e["wall_s_mean"], e["wall_s_std"]), e.get("device") or "–"])
+    return out
+
+
+HEADER = ["task", "method", "success (mean ± std over seeds)", "env steps", "wall-clock", "card"]
+
+
+def table(summary: dict, source: Path) -> str:
+    lines = [f"**{summary.get('name', source.parent.name)}** (`{_display(source)}`)", "",
+             "| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows(summary)]
+    eps = sorted({e.get("eval_episodes") for e in summary["entries"] if e.get("eval_episodes")})
+    lines += ["", f"Success: per seed the mean eval success rate of the last 3 evaluations "
+              f"({'/'.join(map(str, eps)) or '?'} episodes each); ± is the population std over "
+              "seeds. Wall-clock includes start-up and compilation."]
+    cmds = summary.get("commands") or ([summary["command"]] if summary.get("command") else [])
+    if cmds:
+        lines += ["", "Regenerate (finished runs are skipped; `--force` retrains):", ""]
+        lines += [f"    {c}" for c in cmds]
+    return "\n".join(lines)
+
+
+def render(paths: list[str | Path]) -> str:
+    parts = []
+    for p in paths:
+        src, s = load(p)
+        parts.append(table(s, src))
+    return "\n\n".join(parts)
+
+
+def replace_block(text: str, block: str) -> str:
+    body = f"{BEGIN}\n{block}\n{END}"
+    if BEGIN in text and END in text and text.index(BEGIN) < text.index(END):
+        i, j = text.index(BEGIN), text.index(END) + len(END)
+        return text[:i] + body + text[j:]
+    if BEGIN in text or END in text:
+        raise ValueError(f"README has only one of {BEGIN} / {END} (or in the wrong order); fix it by hand")
+    return text.rstrip("\n") + "\n\n## Results\n\n" + body + "\n"
+
+
+def main(argv: list[str] | None = None) -> str:
+    p = argparse.ArgumentParser(prog="python experiments/results_table.py",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("summaries", nargs="+", help="grid summary.json files or grid folders")
+    p.add_argument("--readme", action="store_true",
+                   help="replace the results block of README.md (or of --readme-path)")
+    p.add_argument("--readme-path", default=str(ROOT / "README.md"), help="default %(default)s")
+    args = p.parse_args(argv)
+    out = render(args.summaries)
+    print(out)
+    if args.readme:
+        regen = shlex.join(["python", "experiments/results_table.py", "--readme",
+                            *[_display(load(s)[0]) for s in args.summaries]])
+        block = out + f"\n\nThis block: `{regen}`"
+        path = Path(args.readme_path)
+        text = path.read_text() if path.exists() else ""
+        path.write_text(replace_block(text, block))
+        print(f"\nupdated {path}")
+    return out
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (FileNotFoundError, ValueError) as e:
+        sys.exit(f"error: {e}")

@@ -1,0 +1,207 @@
+"""Experiment tooling (experiments/run.py, plot.py, results_table.py, the ablation configs): a
+2-seed smoke grid of probe_countdown for ac3 and bc, its summary against NumPy, skipping of
+finished runs, plots, the Markdown table and the README block, resume bookkeeping on a
+hand-made run folder, and every ablation variant through the trainer's CLI parser + validate."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ac3_jax.config import validate
+from envs.registry import TASKS
+from experiments import plot as xplot
+from experiments import results_table as xtable
+from experiments import run as xrun
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grids")
+    # shaping none skips the goal-net pre-training (not what is tested here); the persistent
+    # compilation cache (default on) makes the second seed of each method load its executables.
+    argv = ["--name", "g", "--tasks", "probe_countdown", "--methods", "ac3", "bc",
+            "--seeds", "0", "1", "--preset", "smoke", "--set", "reward.shaping=none",
+            "--out-root", str(out)]
+    res = xrun.main(argv)
+    return out / "g", argv, res
+
+
+def test_grid_runs_and_summary(grid):
+    grid_dir, argv, res = grid
+    folders = [f"probe_countdown-{m}-s{s}" for m in ("ac3", "bc") for s in (0, 1)]
+    assert res["status"] == {f: "trained" for f in folders}
+    for f in folders:
+        run = json.loads((grid_dir / f / "summary.json").read_text())
+        method, seed = f.split("-")[1], int(f[-1])
+        assert (run["task"], run["method"], run["seed"]) == ("probe_countdown", method, seed)
+        assert run["env_steps"] == (32 if method == "ac3" else 0)
+        cfg = json.loads((grid_dir / f / "config.json").read_text())
+        assert cfg["reward"]["shaping"] == "none" and cfg["preset"] == "smoke"  # --set reached it
+        marker = xrun.read_marker(grid_dir / f)
+        assert marker["overrides"] == {"reward.shaping": "none"} and len(marker["attempts"]) == 1
+
+    summary = json.loads((grid_dir / "summary.json").read_text())
+    assert summary == res["summary"]
+    assert [e["method"] for e in summary["entries"]] == ["ac3", "bc"]
+    for e in summary["entries"]:
+        runs = [json.loads((grid_dir / r / "summary.json").read_text()) for r in e["runs"]]
+        assert e["seeds"] == [0, 1] and [r["seed"] for r in runs] == [0, 1]
+        succ = [r["success_last3_mean"] for r in runs]  # never resumed: the trainer's number
+        wall = [r["wall_s"] for r in runs]
+        assert e["success_per_seed"] == pytest.approx(succ)
+        assert e["success_mean"] == pytest.approx(np.mean(succ))
+        assert e["success_std"] == pytest.approx(np.std(succ))
+        assert e["wall_s_per_seed"] == pytest.approx(wall)
+        assert e["wall_s_mean"] == pytest.approx(np.mean(wall))
+        assert e["wall_s_std"] == pytest.approx(np.std(wall))
+        assert e["env_steps_per_seed"] == [r["env_steps"] for r in runs]
+        assert e["device"] == runs[0]["device"] == "cpu"
+        cmd = e["command"]
+        assert cmd.startswith("python -m experiments.run --name g --tasks probe_countdown")
+        assert f"--methods {e['method']} --seeds 0 1 --preset smoke" in cmd
+        assert "--set reward.shaping=none" in cmd and f"--out-root {grid_dir.parent}" in cmd
+    assert summary["commands"] == [
+        f"python -m experiments.run --name g --tasks probe_countdown --methods ac3 bc --seeds 0 1 "
+        f"--preset smoke --set reward.shaping=none --out-root {grid_dir.parent}"]
+
+
+def test_rerun_skips_finished_runs(grid):
+    grid_dir, argv, _ = grid
+    stamps = {p: p.stat().st_mtime_ns for p in grid_dir.glob("*/summary.json")}
+    t0 = time.time()
+    res = xrun.main(argv)
+    assert set(res["status"].values()) == {"skipped"}
+    assert time.time() - t0 < 20  # no training, no compiling
+    assert {p: p.stat().st_mtime_ns for p in grid_dir.glob("*/summary.json")} == stamps
+    assert all(len(xrun.read_marker(p.parent)["attempts"]) == 1 for p in stamps)
+    # the same folder asked with other overrides: refused, not silently reused
+    other = [a for a in argv if a not in ("--set", "reward.shaping=none")]
+    with pytest.raises(ValueError, match="--force"):
+        xrun.main(other)
+
+
+def test_plots_written(grid):
+    grid_dir, _, _ = grid
+    paths = xplot.main([str(grid_dir)])
+    assert [p.name for p in paths] == ["curves_steps.png", "curves_wallclock.png"]
+    for p in paths:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_results_table_and_readme(grid, tmp_path):
+    grid_dir, _, res = grid
+    out = xtable.render([grid_dir / "summary.json"])
+    for e in res["summary"]["entries"]:
+        assert f"| probe_countdown | {e['method']} | {e['success_mean']:.3f} ± {e['success_std']:.3f}" in out
+    assert "0 (32 updates)" in out and "| cpu |" in out  # bc: no env steps
+    assert res["summary"]["commands"][0] in out
+
+    readme = tmp_path / "README.md"
+    readme.write_text("# title\n\ntext\n")
+    for _ in range(2):  # inserted once, then replaced in place
+        xtable.main(["--readme", "--readme-path", str(readme), str(grid_dir)])
+    text = readme.read_text()
+    assert text.startswith("# title\n\ntext\n\n## Results\n")
+    assert text.count(xtable.BEGIN) == 1 and text.count(xtable.END) == 1
+    assert "| probe_countdown | bc |" in text and "results_table.py --readme" in text
+
+
+def _fake_run(d: Path, seed: int, attempts: list[list[tuple[int, float, float]]], wall_s: float):
+    """A run folder as run.py leaves it: attempts = [[(step, success, wall), ...], ...]."""
+    d.mkdir(parents=True)
+    rows, starts = [], []
+    for att in attempts:
+        starts.append(len(rows))
+        rows += [{"kind": "eval", "step": st, "eval/success_rate": sr, "time/wall_s": w}
+                 for st, sr, w in att]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (d / "summary.json").write_text(json.dumps({
+        "task": "t", "method": "ac3", "seed": seed, "steps": 40, "updates": 20, "env_steps": 40,
+        "wall_s": wall_s, "final_success_rate": rows[-1]["eval/success_rate"],
+        "success_last3_mean": None, "device": "cpu"}))
+    (d / "run.json").write_text(json.dumps({
+        "task": "t", "label": "ac3", "method": "ac3", "seed": seed, "preset": "paper",
+        "overrides": {}, "ablation": None, "index": 0, "set": {},
+        "attempts": [{"metrics_start_line": s} for s in starts]}))
+
+
+def test_summary_of_varied_and_resumed_runs(tmp_path):
+    """Scores that differ between seeds; a resumed seed whose rows after its checkpoint were
+    logged twice (the last written wins) and whose wall-clock is summed over its attempts."""
+    g = tmp_path / "fake"
+    _fake_run(g / "t-ac3-s0", 0, [[(0, 0.0, 1.0), (10, 0.2, 2.0), (20, 0.4, 3.0), (30, 0.5, 4.0)]], 5.0)
+    _fake_run(g / "t-ac3-s1", 1, [[(0, 0.1, 1.0), (10, 0.3, 2.0), (20, 0.9, 3.0)],
+                                  [(20, 0.6, 1.5), (30, 0.7, 2.5), (40, 0.8, 3.5)]], 4.0)
+    s = xrun.summarize(g, write=False)
+    (e,) = s["entries"]
+    per_seed = [np.mean([0.2, 0.4, 0.5]), np.mean([0.6, 0.7, 0.8])]
+    assert e["success_per_seed"] == pytest.approx(per_seed)
+    assert e["success_mean"] == pytest.approx(np.mean(per_seed))
+    assert e["success_std"] == pytest.approx(np.std(per_seed))
+    assert e["wall_s_per_seed"] == pytest.approx([5.0, 3.0 + 4.0])
+    assert e["attempts_per_seed"] == [1, 2]
+    curve = xrun.eval_curve(g / "t-ac3-s1")
+    assert [c["step"] for c in curve] == [0, 10, 20, 30, 40]
+    assert [c["wall_total_s"] for c in curve] == pytest.approx([1.0, 2.0, 4.5, 5.5, 6.5])
+    (g / "summary.json").write_text(json.dumps(s))
+    assert all(p.stat().st_size > 5000 for p in xplot.plot_grid(g))
+
+
+@pytest.mark.parametrize("name", ["nC", "shaping", "actor_all", "chunk_len"])
+def test_ablation_variants_validate(name):
+    raw = json.loads((ROOT / "experiments" / "configs" / "ablations" / f"{name}.json").read_text())
+    assert isinstance(raw, list) and all(set(v) == {"label", "overrides"} for v in raw)
+    seen = set()
+    for v in xrun.load_ablation(name):
+        cfg = xrun.resolve_config("paper", "saucepan_to_hob", v["method"], 0, v["overrides"])
+        validate(cfg, tuple(TASKS))
+        for k, want in v["overrides"].items():
+            got = cfg
+            for part in k.split("."):
+                got = getattr(got, part)
+            assert got == want, (v["label"], k)
+        a, r = cfg.agent, cfg.reward
+        seen.add({"nC": (a.nstep, a.chunk_len), "chunk_len": (a.nstep, a.chunk_len),
+                  "shaping": (r.shaping, r.bonus), "actor_all": a.actor_on_all}[name])
+    assert seen == {
+        "nC": {(1, 16), (4, 16), (8, 16), (16, 16), (4, 4)},
+        "chunk_len": {(4, 4), (4, 8), (4, 16)},
+        "shaping": {("none", 0.1), ("constant", 0.1), ("constant", 1.0), ("linear", 0.1)},
+        "actor_all": {False, True},
+    }[name]
+
+
+def test_ablation_plan_defaults():
+    name, specs = xrun.plan(xrun.build_parser().parse_args(["--ablation", "nC"]))
+    assert name == "nC" and len(specs) == 5 * 3
+    assert {s.preset for s in specs} == {"paper"} and {s.task for s in specs} == {"saucepan_to_hob"}
+    assert specs[0].folder == "saucepan_to_hob-ac3-n1C16-s0"
+    assert specs[0].overrides == {"agent.nstep": 1, "agent.chunk_len": 16}
+
+
+def test_unknown_ablation_lists_valid_names():
+    with pytest.raises(ValueError, match="unknown ablation 'nope'") as e:
+        xrun.main(["--ablation", "nope"])
+    for n in ("nC", "shaping", "actor_all", "chunk_len"):
+        assert n in str(e.value)
+    out = subprocess.run([sys.executable, str(ROOT / "experiments" / "run.py"), "--ablation", "nope"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0 and "valid ablations" in out.stderr and "nC" in out.stderr
+
+
+def test_bad_override_fails_before_training(tmp_path):
+    argv = ["--name", "bad", "--tasks", "probe_countdown", "--methods", "ac3", "--seeds", "0",
+            "--preset", "smoke", "--out-root", str(tmp_path)]
+    with pytest.raises(ValueError, match="agent.nstep"):
+        xrun.main(argv + ["--set", "agent.nstep=99"])  # > agent.chunk_len = 4 in smoke
+    with pytest.raises(ValueError, match="agent.nsteps"):
+        xrun.main(argv + ["--set", "agent.nsteps=2"])
+    assert not (tmp_path / "bad").exists()
