@@ -13,7 +13,6 @@ returning an object with the BatchEnv protocol (``reset(key)``, ``step(state, ac
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from pathlib import Path
