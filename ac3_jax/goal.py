@@ -46,8 +46,10 @@ def pretrain(
         z = goal_apply(p, normalize(q)), goal_apply(p, normalize(pos)), goal_apply(p, normalize(neg))
         return losses.triplet_loss(*z, cfg.margin)
 
+    # demo_obs is an argument, not a closure: captured arrays would be baked into the program
+    # as constants (hundreds of MB for pixel demos), slowing compilation.
     @jax.jit
-    def epoch(p, opt_state, trip, key):
+    def epoch(p, opt_state, trip, key, demo_obs):
         q_idx, p_idx, n_idx = trip
         m = q_idx.shape[0]
         nb = max(m // cfg.goal_batch, 1)
@@ -75,7 +77,7 @@ def pretrain(
         )
         for _ in range(cfg.goal_epochs):
             key, k_ep = jax.random.split(key)
-            params, opt_state, l = epoch(params, opt_state, trip, k_ep)
+            params, opt_state, l = epoch(params, opt_state, trip, k_ep, demo_obs)
             history.append(float(l))
     return params, history
 
