@@ -71,13 +71,14 @@ class Agent:
         self.action_size = action_size
         self.use_critic = use_critic
         C, H = agent_cfg.chunk_len, net_cfg.hidden
+        dt = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[net_cfg.dtype]
 
         def enc():
-            return networks.make_encoder(obs_kind, H, net_cfg.feature_dim, state_keys)
+            return networks.make_encoder(obs_kind, H, net_cfg.feature_dim, state_keys, dt)
 
-        self.actor_net = networks.ChunkActor(enc(), action_size, C, H, net_cfg.gru)
+        self.actor_net = networks.ChunkActor(enc(), action_size, C, H, net_cfg.gru, dt)
         self.critic_net = networks.TwinCritic(
-            lambda: networks.ChunkCritic(enc(), C, H, net_cfg.gru)
+            lambda: networks.ChunkCritic(enc(), C, H, net_cfg.gru, dt)
         )
         self.goal_net = networks.GoalNet(enc(), net_cfg.goal_dim)
 
@@ -120,8 +121,60 @@ class Agent:
 
     # ---- one update --------------------------------------------------------------------------
     def update(self, state: AgentState, batch, key: jax.Array) -> tuple[AgentState, dict]:
-        """Critic step (n-step TD), then actor step against the updated critic, then the soft
-        target update. ``batch`` has normalised observations."""
+        """One gradient step of critic and actor, then the soft target update. ``batch`` has
+        normalised observations. ``cfg.fused_update`` picks the fused (simultaneous) or the
+        sequential (critic first) form; both compute the same losses."""
+        if self.use_critic and self.cfg.fused_update:
+            return self._update_fused(state, batch, key)
+        return self._update_sequential(state, batch, key)
+
+    def fused_grads(self, state: AgentState, batch, key: jax.Array):
+        """Gradients of the fused update: (critic grads, actor grads, metrics).
+
+        1. π on [s; s'] in one actor forward (both use the current actor; only the s half
+           receives a cotangent).
+        2. y from the target twin critics at (s', π(s') + ε).
+        3. One forward/backward of the twin critics stacked with a stop-gradient copy of
+           themselves: copy 0 scores the executed chunk (TD loss, parameter gradients), copy 1
+           scores π(s) (actor's Q term: gradients reach π(s) only)."""
+        cfg = self.cfg
+        n = batch.actions.shape[0]
+        obs_all = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch.obs, batch.next_obs)
+        pred_all, actor_vjp = jax.vjp(lambda p: self.actor_apply(p, obs_all), state.actor)
+        pred, next_a = pred_all[:n], pred_all[n:]
+        y = losses.critic_target(self.critic_apply, state.critic_target, next_a, batch, key, cfg)
+
+        def joint(critic_params, pred):
+            pair = jax.tree.map(lambda p: jnp.stack([p, jax.lax.stop_gradient(p)]), critic_params)
+            acts = jnp.stack([batch.actions, pred])
+            q = jax.vmap(self.critic_apply, in_axes=(0, None, 0))(pair, batch.obs, acts)  # [2, 2, N]
+            l_c, m_c = losses.td_loss(q[0], y, batch.valid)
+            l_a, m_a = losses.actor_objective(pred, q[1].min(0), batch, cfg, cfg.lambda_q)
+            return l_c + l_a, {**m_c, **m_a}
+
+        (_, metrics), (g_c, g_pred) = jax.value_and_grad(joint, argnums=(0, 1), has_aux=True)(
+            state.critic, pred
+        )
+        (g_a,) = actor_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+        return g_c, g_a, metrics
+
+    def _update_fused(self, state: AgentState, batch, key: jax.Array) -> tuple[AgentState, dict]:
+        g_c, g_a, metrics = self.fused_grads(state, batch, key)
+        upd, critic_opt = self.critic_tx.update(g_c, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, upd)
+        upd, actor_opt = self.actor_tx.update(g_a, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, upd)
+        metrics["critic/grad_norm"] = optax.global_norm(g_c)
+        metrics["actor/grad_norm"] = optax.global_norm(g_a)
+        target = optax.incremental_update(critic, state.critic_target, self.cfg.tau)
+        new = state.replace(
+            actor=actor, critic=critic, critic_target=target, actor_opt=actor_opt,
+            critic_opt=critic_opt, updates=state.updates + 1,
+        )
+        return new, metrics
+
+    def _update_sequential(self, state: AgentState, batch, key: jax.Array) -> tuple[AgentState, dict]:
+        """Critic step (n-step TD), then actor step against the updated critic."""
         metrics = {}
         critic, critic_opt, target = state.critic, state.critic_opt, state.critic_target
         if self.use_critic:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -53,7 +54,11 @@ class Checkpointer:
         self.manager.save(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave({f"{i:06d}": l for i, l in enumerate(leaves)}),
+                # Orbax refuses zero-size arrays; they carry no data (the signature records their
+                # shapes), so they are rebuilt from the target on restore.
+                state=ocp.args.StandardSave(
+                    {f"{i:06d}": l for i, l in enumerate(leaves) if np.size(l) > 0}
+                ),
                 meta=ocp.args.JsonSave(meta),
             ),
             force=True,
@@ -80,12 +85,14 @@ class Checkpointer:
                 "(different task, shapes or code version); refusing to restore"
             )
         leaves, treedef = jax.tree.flatten(target)
-        abstract = {f"{i:06d}": jax.ShapeDtypeStruct(np.shape(l), l.dtype) for i, l in enumerate(leaves)}
+        abstract = {f"{i:06d}": jax.ShapeDtypeStruct(np.shape(l), l.dtype)
+                    for i, l in enumerate(leaves) if np.size(l) > 0}
         try:
             restored = self.manager.restore(
                 step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
             )["state"]
-            new_leaves = [restored[f"{i:06d}"] for i in range(len(leaves))]
+            new_leaves = [restored[f"{i:06d}"] if np.size(l) > 0 else jnp.zeros(np.shape(l), l.dtype)
+                          for i, l in enumerate(leaves)]
         except Exception as e:  # noqa: BLE001
             raise CheckpointError(f"checkpoint {self.directory}/{step} is corrupt or incomplete: {e}") from e
         for a, b in zip(new_leaves, leaves):

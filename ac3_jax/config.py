@@ -26,6 +26,9 @@ class NetworkConfig:
     """Encoder output width."""
     goal_dim: int = 1024
     """Goal-network latent size (paper: 1024)."""
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    """Compute dtype of the networks' matmuls/convolutions. Parameters, optimiser state, the
+    GRU's carried state and gates, LayerNorm statistics, losses and targets stay float32."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +60,12 @@ class AgentConfig:
     norm ('sum')."""
     max_grad_norm: float = 0.0
     """Global-norm gradient clipping; 0 disables (the paper clips nothing)."""
+    fused_update: bool = True
+    """One fused pass per update: the actor runs once on [s; s'], and the critic's TD pass and
+    the actor's Q pass share one twin-critic forward/backward, so the actor's Q gradient comes
+    from the critic *before* this update's critic step (simultaneous updates). False: the
+    sequential order (critic step, then the actor against the updated critic), 8 instead of 4
+    chained GRU passes. The paper leaves the order open."""
 
 
 @dataclass(frozen=True)
@@ -165,6 +174,10 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
                  "target_noise_clip", "explore_noise", "explore_noise_clip", "max_grad_norm"):
         v = getattr(a, name)
         need(v >= 0, f"agent.{name}={v} must be >= 0")
+    need(cfg.network.dtype in ("float32", "bfloat16"), f"network.dtype={cfg.network.dtype!r}; allowed: 'float32', 'bfloat16'")
+    for name in ("hidden", "gru", "feature_dim", "goal_dim"):
+        v = getattr(cfg.network, name)
+        need(v >= 1, f"network.{name}={v} must be >= 1")
     need(a.bc_reduction in ("mean", "sum"), f"agent.bc_reduction={a.bc_reduction!r}; allowed: 'mean', 'sum'")
     need(r.shaping in ("none", "constant", "linear"), f"reward.shaping={r.shaping!r}; allowed: 'none', 'constant', 'linear'")
     for name in ("anchor_interval", "goal_resamples", "goal_epochs", "goal_batch", "negs_per_pos"):

@@ -25,62 +25,87 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
     return (x * m).sum() / jnp.maximum(count, 1.0), count
 
 
+def critic_target(critic_apply: CriticApply, target_params, next_a: jax.Array, batch, key,
+                  cfg: AgentConfig) -> jax.Array:
+    """y_t = Σ_{k<n'} γ^k r'_{t+k} + γ^{n'}·[no termination]·min_i Q_φ'i(s_{t+n'}, π(s_{t+n'}) + ε),
+    ε = clip(N(0, σ), −c, c) (TD3 smoothing). ``next_a`` = π(s_{t+n'}) [N, C, A]. Returns y [N]
+    (no gradient)."""
+    noise = jnp.clip(
+        cfg.target_noise * jax.random.normal(key, next_a.shape),
+        -cfg.target_noise_clip,
+        cfg.target_noise_clip,
+    )
+    next_a = jnp.clip(jax.lax.stop_gradient(next_a) + noise, -1.0, 1.0)
+    next_q = critic_apply(target_params, batch.next_obs, next_a).min(axis=0)  # [N]
+    rewards = targets.shaped_rewards(batch.rewards, batch.intrinsic, batch.terminated)
+    ret = targets.nstep_return(rewards, batch.mask, cfg.gamma)
+    disc = targets.bootstrap_discount(batch.n_eff, batch.bootstrap, cfg.gamma)
+    return jax.lax.stop_gradient(targets.td_target(ret, disc, next_q))
+
+
+def td_loss(q: jax.Array, y: jax.Array, valid: jax.Array) -> tuple[jax.Array, dict]:
+    """Σ_i mean_valid (Q_i − y)² for the twin Q [2, N] against targets y [N]."""
+    td = q - y[None]
+    loss, _ = _masked_mean((td**2).sum(0), valid)
+    metrics = {
+        "critic/loss": loss,
+        "critic/q_mean": _masked_mean(q.mean(0), valid)[0],
+        "critic/target_q_mean": _masked_mean(y, valid)[0],
+        "critic/target_q_max": jnp.where(valid, y, -jnp.inf).max(),
+        "critic/td_abs": _masked_mean(jnp.abs(td).mean(0), valid)[0],
+    }
+    return loss, metrics
+
+
 def make_critic_loss(actor_apply: ActorApply, critic_apply: CriticApply, cfg: AgentConfig):
-    """L(φ) = Σ_i E[(Q_φi(s_t, A_t^exp) − y_t)²],
-    y_t = Σ_{k<n'} γ^k r'_{t+k} + γ^{n'}·[no termination]·min_i Q_φ'i(s_{t+n'}, π(s_{t+n'}) + ε)."""
+    """L(φ) = Σ_i E[(Q_φi(s_t, A_t^exp) − y_t)²] with y_t of ``critic_target``."""
 
     def loss_fn(critic_params, target_params, actor_params, batch, key):
         next_a = actor_apply(actor_params, batch.next_obs)
-        noise = jnp.clip(
-            cfg.target_noise * jax.random.normal(key, next_a.shape),
-            -cfg.target_noise_clip,
-            cfg.target_noise_clip,
-        )
-        next_a = jnp.clip(next_a + noise, -1.0, 1.0)
-        next_q = critic_apply(target_params, batch.next_obs, next_a).min(axis=0)  # [N]
-        rewards = targets.shaped_rewards(batch.rewards, batch.intrinsic, batch.terminated)
-        ret = targets.nstep_return(rewards, batch.mask, cfg.gamma)
-        disc = targets.bootstrap_discount(batch.n_eff, batch.bootstrap, cfg.gamma)
-        y = jax.lax.stop_gradient(targets.td_target(ret, disc, next_q))
+        y = critic_target(critic_apply, target_params, next_a, batch, key, cfg)
         q = critic_apply(critic_params, batch.obs, batch.actions)  # [2, N]
-        td = q - y[None]
-        loss, _ = _masked_mean((td**2).sum(0), batch.valid)
-        metrics = {
-            "critic/loss": loss,
-            "critic/q_mean": _masked_mean(q.mean(0), batch.valid)[0],
-            "critic/target_q_mean": _masked_mean(y, batch.valid)[0],
-            "critic/target_q_max": jnp.where(batch.valid, y, -jnp.inf).max(),
-            "critic/td_abs": _masked_mean(jnp.abs(td).mean(0), batch.valid)[0],
-        }
-        return loss, metrics
+        return td_loss(q, y, batch.valid)
 
     return loss_fn
+
+
+def actor_mask(batch, cfg: AgentConfig) -> jax.Array:
+    """m = success flag ∧ valid (or valid alone when ``cfg.actor_on_all``)."""
+    return batch.valid if cfg.actor_on_all else jnp.logical_and(batch.valid, batch.success)
+
+
+def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentConfig,
+                    lam_q: float) -> tuple[jax.Array, dict]:
+    """λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·q_pi, for chunks ``pred`` [N, C, A]
+    and q_pi = min_i Q_φi(s, π(s)) [N] (None: no Q term)."""
+    sq = (pred - batch.actions) ** 2
+    bc = sq.sum((1, 2)) if cfg.bc_reduction == "sum" else sq.mean((1, 2))
+    mask = actor_mask(batch, cfg)
+    bc_loss, count = _masked_mean(bc, mask)
+    loss = cfg.lambda_bc * bc_loss
+    metrics = {"actor/bc_loss": bc_loss, "actor/b_succ": count}
+    if q_pi is not None and lam_q > 0:
+        q_loss, _ = _masked_mean(-q_pi, mask)
+        loss = loss + lam_q * q_loss
+        metrics["actor/q_pi"] = -q_loss
+    metrics["actor/loss"] = loss
+    return loss, metrics
 
 
 def make_actor_loss(actor_apply: ActorApply, critic_apply: CriticApply | None, cfg: AgentConfig,
                     lambda_q: float | None = None):
     """L(θ) = λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·min_i Q_φi(s, π(s)).
 
-    m = success flag ∧ valid (or valid alone when ``cfg.actor_on_all``). With B_succ = 0 the loss
-    and its gradient are exactly zero (the sums are divided by max(B_succ, 1)).
-    ``critic_apply=None`` (chunk-wise BC) drops the Q term."""
+    With B_succ = 0 the loss and its gradient are exactly zero (the sums are divided by
+    max(B_succ, 1)). ``critic_apply=None`` (chunk-wise BC) drops the Q term."""
     lam_q = cfg.lambda_q if lambda_q is None else lambda_q
 
     def loss_fn(actor_params, critic_params, batch):
         pred = actor_apply(actor_params, batch.obs)  # [N, C, A]
-        sq = (pred - batch.actions) ** 2
-        bc = sq.sum((1, 2)) if cfg.bc_reduction == "sum" else sq.mean((1, 2))
-        mask = batch.valid if cfg.actor_on_all else jnp.logical_and(batch.valid, batch.success)
-        bc_loss, count = _masked_mean(bc, mask)
-        loss = cfg.lambda_bc * bc_loss
-        metrics = {"actor/bc_loss": bc_loss, "actor/b_succ": count}
+        q_pi = None
         if critic_apply is not None and lam_q > 0:
-            q = critic_apply(critic_params, batch.obs, pred).min(axis=0)
-            q_loss, _ = _masked_mean(-q, mask)
-            loss = loss + lam_q * q_loss
-            metrics["actor/q_pi"] = -q_loss
-        metrics["actor/loss"] = loss
-        return loss, metrics
+            q_pi = critic_apply(critic_params, batch.obs, pred).min(axis=0)
+        return actor_objective(pred, q_pi, batch, cfg, lam_q)
 
     return loss_fn
 

@@ -11,7 +11,7 @@ n = tanh(W_in x + r ⊙ (W_hn h + b_hn)), h' = (1 − z) ⊙ n + z ⊙ h.
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -20,10 +20,13 @@ import flax.linen as nn
 Obs = dict[str, jax.Array]
 
 
-def mlp_block(x: jax.Array, width: int, name: str) -> jax.Array:
-    """Dense → LayerNorm → SiLU."""
-    x = nn.Dense(width, name=f"{name}_dense")(x)
-    x = nn.LayerNorm(name=f"{name}_ln")(x)
+Dtype = Any  # jnp.float32 or jnp.bfloat16: the compute dtype; parameters always stay float32.
+
+
+def mlp_block(x: jax.Array, width: int, name: str, dtype: Dtype = jnp.float32) -> jax.Array:
+    """Dense → LayerNorm → SiLU (LayerNorm statistics are always reduced in float32)."""
+    x = nn.Dense(width, dtype=dtype, name=f"{name}_dense")(x)
+    x = nn.LayerNorm(dtype=dtype, name=f"{name}_ln")(x)
     return nn.silu(x)
 
 
@@ -37,12 +40,13 @@ class StateEncoder(nn.Module):
     hidden: int = 512
     feature_dim: int = 512
     keys: Sequence[str] = ("privileged", "proprio")
+    dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
         x = jnp.concatenate([obs[k].astype(jnp.float32) for k in self.keys], axis=-1)
-        x = mlp_block(x, self.hidden, "enc0")
-        x = mlp_block(x, self.feature_dim, "enc1")
+        x = mlp_block(x, self.hidden, "enc0", self.dtype)
+        x = mlp_block(x, self.feature_dim, "enc1", self.dtype)
         return x
 
 
@@ -58,33 +62,37 @@ class PixelEncoder(nn.Module):
     feature_dim: int = 512
     channels: Sequence[int] = (32, 64, 128, 256)
     view_dim: int = 256
+    dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
         pix = obs["pixels"]
         b, cams = pix.shape[0], pix.shape[1]
-        x = pix.astype(jnp.float32) / 255.0 - 0.5
+        x = (pix.astype(jnp.float32) / 255.0 - 0.5).astype(self.dtype)
 
         # Per-camera weights: the conv tower is vmapped over the camera axis.
         x = x.reshape((b, cams) + pix.shape[2:])
-        views = _ViewTowers(self.channels, self.view_dim, name="views")(x)  # [B, cams, view_dim]
-        fused = jnp.concatenate([views.reshape((b, -1)), obs["proprio"].astype(jnp.float32)], -1)
-        fused = mlp_block(fused, self.hidden, "fuse0")
-        return mlp_block(fused, self.feature_dim, "fuse1")
+        views = _ViewTowers(self.channels, self.view_dim, self.dtype, name="views")(x)  # [B, cams, view_dim]
+        fused = jnp.concatenate(
+            [views.reshape((b, -1)).astype(jnp.float32), obs["proprio"].astype(jnp.float32)], -1
+        )
+        fused = mlp_block(fused, self.hidden, "fuse0", self.dtype)
+        return mlp_block(fused, self.feature_dim, "fuse1", self.dtype)
 
 
 class _ViewTower(nn.Module):
     channels: Sequence[int]
     view_dim: int
+    dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, v: jax.Array) -> jax.Array:  # [B, H, W, ch]
         for i, ch in enumerate(self.channels):
-            v = nn.Conv(ch, (3, 3), strides=(2, 2), padding="SAME", name=f"conv{i}")(v)
-            v = nn.LayerNorm(name=f"conv{i}_ln")(v)
+            v = nn.Conv(ch, (3, 3), strides=(2, 2), padding="SAME", dtype=self.dtype, name=f"conv{i}")(v)
+            v = nn.LayerNorm(dtype=self.dtype, name=f"conv{i}_ln")(v)
             v = nn.silu(v)
         v = v.reshape((v.shape[0], -1))
-        return mlp_block(v, self.view_dim, "view")
+        return mlp_block(v, self.view_dim, "view", self.dtype)
 
 
 _ViewTowers = nn.vmap(
@@ -96,30 +104,36 @@ _ViewTowers = nn.vmap(
 )
 
 
-def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str]) -> nn.Module:
+def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str],
+                 dtype: Dtype = jnp.float32) -> nn.Module:
     if kind == "state":
-        return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys))
+        return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys), dtype=dtype)
     if kind == "pixels":
-        return PixelEncoder(hidden=hidden, feature_dim=feature_dim)
+        return PixelEncoder(hidden=hidden, feature_dim=feature_dim, dtype=dtype)
     raise ValueError(f"encoder kind must be one of ('state', 'pixels'), got {kind!r}")
 
 
 class ChunkGRU(nn.Module):
-    """GRU over a short static sequence. x: [B, C, D] → hidden states [B, C, H]."""
+    """GRU over a short static sequence. x: [B, C, D] → hidden states [B, C, H] (in ``dtype``).
+
+    With ``dtype=bfloat16`` the matmuls take bf16 inputs and accumulate in float32; the gate
+    arithmetic and the carried hidden state stay float32 over the C steps."""
 
     features: int
+    dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         h_dim = self.features
         # All input projections in one matmul: [B, C, 3H] (gates r, z, n).
-        xi = nn.Dense(3 * h_dim, name="input")(x)
+        xi = nn.Dense(3 * h_dim, dtype=self.dtype, name="input")(x).astype(jnp.float32)
         w_h = self.param("hidden_kernel", nn.initializers.orthogonal(), (h_dim, 3 * h_dim))
         b_hn = self.param("hidden_bias_n", nn.initializers.zeros, (h_dim,))
-        h = jnp.zeros((x.shape[0], h_dim), x.dtype)
+        w_h = w_h.astype(self.dtype)
+        h = jnp.zeros((x.shape[0], h_dim), jnp.float32)
         outs = []
         for t in range(x.shape[1]):  # C is static and small: unrolled on purpose.
-            hh = h @ w_h
+            hh = jnp.dot(h.astype(self.dtype), w_h, preferred_element_type=jnp.float32)
             xr, xz, xn = jnp.split(xi[:, t], 3, axis=-1)
             hr, hz, hn = jnp.split(hh, 3, axis=-1)
             r = nn.sigmoid(xr + hr)
@@ -127,7 +141,7 @@ class ChunkGRU(nn.Module):
             n = jnp.tanh(xn + r * (hn + b_hn))
             h = (1.0 - z) * n + z * h
             outs.append(h)
-        return jnp.stack(outs, axis=1)
+        return jnp.stack(outs, axis=1).astype(self.dtype)
 
 
 class ChunkActor(nn.Module):
@@ -142,19 +156,21 @@ class ChunkActor(nn.Module):
     chunk_len: int
     hidden: int = 512
     gru: int = 512
+    dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
+        dt = self.dtype
         feat = self.encoder(obs)  # [B, F]
         step_emb = self.param(
             "step_embed", nn.initializers.normal(0.02), (self.chunk_len, self.hidden)
         )  # == Dense(one_hot(step)) without bias
-        x = nn.Dense(self.hidden, name="in")(feat)[:, None, :] + step_emb[None]
-        x = nn.silu(nn.LayerNorm(name="in_ln")(x))
-        x = mlp_block(x, self.hidden, "mlp1")
-        h = ChunkGRU(self.gru, name="gru")(x)
-        out = nn.Dense(self.action_size, name="head")(h)
-        return jnp.tanh(out)  # [B, C, A]
+        x = nn.Dense(self.hidden, dtype=dt, name="in")(feat)[:, None, :] + step_emb[None].astype(dt)
+        x = nn.silu(nn.LayerNorm(dtype=dt, name="in_ln")(x))
+        x = mlp_block(x, self.hidden, "mlp1", dt)
+        h = ChunkGRU(self.gru, dt, name="gru")(x)
+        out = nn.Dense(self.action_size, dtype=dt, name="head")(h).astype(jnp.float32)
+        return jnp.tanh(out)  # f32 [B, C, A]
 
 
 class ChunkCritic(nn.Module):
@@ -164,22 +180,25 @@ class ChunkCritic(nn.Module):
     chunk_len: int
     hidden: int = 512
     gru: int = 512
+    dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, obs: Obs, actions: jax.Array) -> jax.Array:  # actions [B, C, A]
+        dt = self.dtype
         feat = self.encoder(obs)
         step_emb = self.param(
             "step_embed", nn.initializers.normal(0.02), (self.chunk_len, self.hidden)
         )
         x = (
-            nn.Dense(self.hidden, name="in_feat")(feat)[:, None, :]
-            + nn.Dense(self.hidden, use_bias=False, name="in_act")(actions)
-            + step_emb[None]
+            nn.Dense(self.hidden, dtype=dt, name="in_feat")(feat)[:, None, :]
+            + nn.Dense(self.hidden, use_bias=False, dtype=dt, name="in_act")(actions)
+            + step_emb[None].astype(dt)
         )
-        x = nn.silu(nn.LayerNorm(name="in_ln")(x))
-        x = mlp_block(x, self.hidden, "mlp1")
-        h = ChunkGRU(self.gru, name="gru")(x)
-        return nn.Dense(1, name="q")(h[:, -1])[:, 0]  # [B]
+        x = nn.silu(nn.LayerNorm(dtype=dt, name="in_ln")(x))
+        x = mlp_block(x, self.hidden, "mlp1", dt)
+        h = ChunkGRU(self.gru, dt, name="gru")(x)
+        # The Q head reads the last hidden state in float32.
+        return nn.Dense(1, name="q")(h[:, -1].astype(jnp.float32))[:, 0]  # f32 [B]
 
 
 class TwinCritic(nn.Module):
@@ -217,4 +236,4 @@ class GoalNet(nn.Module):
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
-        return nn.Dense(self.goal_dim, name="out")(self.encoder(obs))
+        return nn.Dense(self.goal_dim, name="out")(self.encoder(obs).astype(jnp.float32))

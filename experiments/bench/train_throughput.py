@@ -74,6 +74,11 @@ def main():
     ap.add_argument("--task", default="saucepan_to_hob")
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024, 2048])
+    ap.add_argument("--variants", nargs="+", default=["bfloat16:fused"],
+                    help="update variants DTYPE:ORDER (float32|bfloat16 : fused|sequential), each "
+                         "timed at every batch size")
+    ap.add_argument("--variant-batch-sizes", type=int, nargs="*", default=None,
+                    help="batch sizes for all variants but the first (default: --batch-sizes)")
     ap.add_argument("--updates", type=int, default=200, help="updates per timed jitted call")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=4, help="timed full iterations")
@@ -91,27 +96,40 @@ def main():
                "jax": jax.__version__, "date": datetime.now(timezone.utc).isoformat(),
                "command": " ".join(sys.argv), "task": args.task, "preset": args.preset,
                "update_only": [], "iteration": None}
-    base_cfg = None
-    for bs in args.batch_sizes:
-        agent = dataclasses.replace(small.get("agent", AgentConfig()), batch_size=bs)
-        ov = dict(small, agent=agent, reward=RewardConfig(shaping="none"))
-        cfg, env, arrays, mk = build(args.task, args.preset, ov, env_options)
-        base_cfg = base_cfg or cfg
-        tr = Trainer(cfg, mk, arrays)
-        ts, const, _ = tr.init(jax.random.PRNGKey(0))
-        # The online buffer is empty here (no MJX compile needed): samples come from the demos,
-        # but the draw tables and gathers over the full-size online buffer are still computed.
-        r = time_updates(tr, ts, const, args.updates, args.repeats)
-        r.pop("ts")
-        row = {"batch_size": bs, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
-               "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs}
-        print(json.dumps(row), flush=True)
-        results["update_only"].append(row)
-        dump(results, args.out)
+    variants = []
+    for v in args.variants:
+        dtype, _, order = v.partition(":")
+        if dtype not in ("float32", "bfloat16") or order not in ("fused", "sequential"):
+            raise SystemExit(f"--variants: {v!r} is not DTYPE:ORDER with DTYPE in (float32, bfloat16) "
+                             "and ORDER in (fused, sequential)")
+        variants.append((dtype, order == "fused"))
+    for vi, (dtype, fused) in enumerate(variants):
+        sizes = args.batch_sizes if vi == 0 or args.variant_batch_sizes is None else args.variant_batch_sizes
+        for bs in sizes:
+            base_agent = small.get("agent", load_preset(args.preset).agent)
+            base_net = small.get("network", load_preset(args.preset).network)
+            agent = dataclasses.replace(base_agent, batch_size=bs, fused_update=fused)
+            net = dataclasses.replace(base_net, dtype=dtype)
+            ov = dict(small, agent=agent, network=net, reward=RewardConfig(shaping="none"))
+            cfg, env, arrays, mk = build(args.task, args.preset, ov, env_options)
+            tr = Trainer(cfg, mk, arrays)
+            ts, const, _ = tr.init(jax.random.PRNGKey(0))
+            # The online buffer is empty here (no MJX compile needed): samples come from the
+            # demos, but the draw tables and gathers over the full-size online buffer are still
+            # computed.
+            r = time_updates(tr, ts, const, args.updates, args.repeats)
+            r.pop("ts")
+            row = {"batch_size": bs, "dtype": dtype, "update_order": "fused" if fused else "sequential",
+                   "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
+                   "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs}
+            print(json.dumps(row), flush=True)
+            results["update_only"].append(row)
+            dump(results, args.out)
 
     if args.no_iteration:
         return
-    # Full iteration of the preset (collect E x num_envs + U updates, anchor rewards on).
+    # Full iteration of the preset (collect E x num_envs + U updates, anchor rewards on), with the
+    # preset's own network dtype and update order.
     ov = dict(small)
     if args.goal_epochs > 0:
         ov["reward"] = RewardConfig(goal_resamples=1, goal_epochs=args.goal_epochs)
@@ -132,6 +150,7 @@ def main():
     results["iteration"] = it = {
         "num_envs": cfg.num_envs, "env_steps_per_iter": cfg.env_steps_per_iter,
         "updates_per_iter": cfg.updates_per_iter, "batch_size": cfg.agent.batch_size,
+        "dtype": cfg.network.dtype, "update_order": "fused" if cfg.agent.fused_update else "sequential",
         "init_s_incl_goal_pretrain": init_s, "goal_pretrain_s": info.get("goal/pretrain_s"),
         "compile_s": compile_s, "seconds_per_iteration": dt / args.iterations,
         "env_steps_per_s": args.iterations * cfg.transitions_per_iter / dt,

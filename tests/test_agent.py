@@ -1,0 +1,129 @@
+"""The fused update computes the same gradients as the separate critic and actor losses (with the
+critic before its step), and the bf16 compute mode stays close to float32."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ac3_jax import losses
+from ac3_jax.agent import Agent
+from ac3_jax.config import AgentConfig, NetworkConfig
+from ac3_jax.replay import Batch
+
+N, C, A, n = 6, 4, 3, 2
+
+
+def _batch(key) -> Batch:
+    ks = jax.random.split(key, 8)
+    obs = lambda k: {"proprio": jax.random.normal(k, (N, 5)), "privileged": jax.random.normal(k, (N, 4)) * 2}
+    term = jnp.zeros((N, n), bool).at[1, 1].set(True)
+    return Batch(
+        obs=obs(ks[0]),
+        actions=jax.random.uniform(ks[1], (N, C, A), minval=-1, maxval=1),
+        rewards=jax.random.uniform(ks[2], (N, n)),
+        intrinsic=jnp.zeros((N, n)),
+        terminated=term,
+        mask=jnp.ones((N, n)),
+        next_obs=obs(ks[3]),
+        n_eff=jnp.full((N,), n, jnp.int32),
+        bootstrap=jnp.ones((N,), bool).at[1].set(False),
+        success=jnp.array([True, False, True, True, False, True]),
+        step=jnp.arange(N, dtype=jnp.int32),
+        valid=jnp.ones((N,), bool).at[5].set(False),
+        index=jnp.zeros((N, 2), jnp.int32),
+        source=jnp.zeros((N,), jnp.int32),
+    )
+
+
+def _agent(dtype="float32", **agent_kw):
+    cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=0.5, **agent_kw)
+    net = NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, dtype=dtype)
+    return Agent(A, "state", ("privileged", "proprio"), cfg, net)
+
+
+def test_fused_gradients_equal_separate_losses():
+    agent = _agent()
+    batch = _batch(jax.random.PRNGKey(0))
+    state = agent.init(jax.random.PRNGKey(1), batch.obs)
+    # make the target critic differ from the online one
+    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.9, state.critic))
+    key = jax.random.PRNGKey(2)
+    g_c, g_a, m = jax.jit(agent.fused_grads)(state, batch, key)
+    (_, m_c), ref_c = jax.value_and_grad(agent._critic_loss, has_aux=True)(
+        state.critic, state.critic_target, state.actor, batch, key)
+    (_, m_a), ref_a = jax.value_and_grad(agent._actor_loss, has_aux=True)(state.actor, state.critic, batch)
+    for got, ref in ((g_c, ref_c), (g_a, ref_a)):
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+    for k in ("critic/loss", "critic/target_q_mean", "actor/bc_loss", "actor/q_pi", "actor/b_succ"):
+        np.testing.assert_allclose(m[k], {**m_c, **m_a}[k], rtol=1e-5, atol=1e-6)
+    # the Q term reaches the actor: its gradient differs from the BC-only gradient
+    bc_only = jax.grad(lambda p: losses.actor_objective(agent.actor_apply(p, batch.obs), None, batch,
+                                                        agent.cfg, 0.0)[0])(state.actor)
+    assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(bc_only)))
+
+
+def test_fused_and_sequential_updates_are_both_finite_and_change_params():
+    batch = _batch(jax.random.PRNGKey(3))
+    for fused in (True, False):
+        agent = _agent(fused_update=fused)
+        state = agent.init(jax.random.PRNGKey(1), batch.obs)
+        new, m = jax.jit(agent.update)(state, batch, jax.random.PRNGKey(0))
+        assert int(new.updates) == 1
+        assert all(np.isfinite(float(v)) for v in m.values())
+        for part in ("actor", "critic", "critic_target"):
+            before, after = jax.tree.leaves(getattr(state, part)), jax.tree.leaves(getattr(new, part))
+            assert any(not np.allclose(x, y) for x, y in zip(before, after)), part
+
+
+@pytest.mark.parametrize("obs_kind", ["state"])
+def test_bfloat16_compute_close_to_float32(obs_kind):
+    batch = _batch(jax.random.PRNGKey(4))
+    a32, a16 = _agent("float32"), _agent("bfloat16")
+    p = a32.init(jax.random.PRNGKey(1), batch.obs)
+    # parameters stay float32 in bf16 mode and have the same structure
+    p16 = a16.init(jax.random.PRNGKey(1), batch.obs)
+    assert jax.tree.structure(p16.actor) == jax.tree.structure(p.actor)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((p16.actor, p16.critic)))
+    act32, act16 = a32.actor_apply(p.actor, batch.obs), a16.actor_apply(p.actor, batch.obs)
+    assert act16.dtype == jnp.float32
+    np.testing.assert_allclose(act16, act32, atol=3e-2)
+    q32 = a32.critic_apply(p.critic, batch.obs, batch.actions)
+    q16 = a16.critic_apply(p.critic, batch.obs, batch.actions)
+    assert q16.dtype == jnp.float32
+    np.testing.assert_allclose(q16, q32, atol=5e-2 * float(jnp.abs(q32).max() + 1))
+    g32 = a32.fused_grads(p, batch, jax.random.PRNGKey(0))[0]
+    g16 = a16.fused_grads(p, batch, jax.random.PRNGKey(0))[0]
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))
+    # gradients point the same way (cosine similarity per leaf group)
+    v32 = jnp.concatenate([x.ravel() for x in jax.tree.leaves(g32)])
+    v16 = jnp.concatenate([x.ravel() for x in jax.tree.leaves(g16)])
+    cos = float(v32 @ v16 / (jnp.linalg.norm(v32) * jnp.linalg.norm(v16)))
+    assert cos > 0.98, cos
+
+
+def test_bad_network_dtype_is_refused():
+    from ac3_jax.config import TrainConfig, validate
+    cfg = TrainConfig(network=dataclasses.replace(NetworkConfig(), dtype="float16"))
+    with pytest.raises(ValueError, match="network.dtype"):
+        validate(cfg)
+
+
+def test_checkpoint_round_trip_with_zero_size_leaves(tmp_path):
+    """MJX states hold zero-size arrays (e.g. no equality constraints); Orbax cannot save them, so
+    the checkpointer rebuilds them from the target."""
+    from ac3_jax.checkpoint import Checkpointer
+    tree = {"a": jnp.arange(6.0).reshape(2, 3), "empty": jnp.zeros((0, 4), jnp.int32),
+            "b": jnp.ones((3,), jnp.bfloat16)}
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(5, tree, {"x": 1})
+    target = jax.tree.map(jnp.zeros_like, tree)
+    got, meta = ck.restore(target)
+    ck.close()
+    assert meta["config"] == {"x": 1}
+    for k in tree:
+        assert got[k].shape == tree[k].shape and got[k].dtype == tree[k].dtype
+        np.testing.assert_array_equal(np.asarray(got[k], np.float32), np.asarray(tree[k], np.float32))
