@@ -280,6 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile-cache", default=str(DEFAULT_CACHE),
                    help="XLA persistent compilation cache folder (default %(default)s)")
     p.add_argument("--no-compile-cache", action="store_true")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="runs trained at the same time, each in its own process sharing the "
+                        "accelerator (GPU memory split evenly; output in <grid>/<run>.log)")
+    p.add_argument("--only", nargs="+", help=argparse.SUPPRESS)  # one worker's runs (--jobs)
     return p
 
 
@@ -338,6 +342,12 @@ def plan(args: argparse.Namespace) -> tuple[str, list[RunSpec]]:
         specs += [RunSpec(t, label, method, s, preset, overrides, args.ablation, i, set_args)
                   for t in tasks for s in seeds]
     specs.sort(key=lambda sp: (tasks.index(sp.task), sp.index, seeds.index(sp.seed)))
+    if getattr(args, "only", None):
+        folders = {sp.folder for sp in specs}
+        bad = sorted(set(args.only) - folders)
+        if bad:
+            raise ValueError(f"--only {bad}: not runs of this grid; runs: {sorted(folders)}")
+        specs = [sp for sp in specs if sp.folder in args.only]
     return name, specs
 
 
@@ -660,10 +670,57 @@ def summarize(grid_dir: Path, command: str | None = None, out_root: Path | None 
         "entries": entries,
     }
     if write:
-        tmp = grid_dir / "summary.json.tmp"
+        tmp = grid_dir / f"summary.json.{os.getpid()}.tmp"  # workers of --jobs write too
         tmp.write_text(json.dumps(summary, indent=2))
         tmp.replace(grid_dir / "summary.json")
     return summary
+
+
+def _strip_jobs(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for i, a in enumerate(argv):
+        if skip:
+            skip = False
+            continue
+        if a == "--jobs":
+            skip = True
+            continue
+        if a.startswith("--jobs="):
+            continue
+        out.append(a)
+    return out
+
+
+def run_parallel(specs: list[RunSpec], argv: list[str], grid_dir: Path, jobs: int,
+                 log=print) -> dict[str, str]:
+    """Train ``specs`` in up to ``jobs`` worker processes at once (``python -m experiments.run
+    <same args> --only <run>``); each worker gets 1/jobs of the GPU memory (XLA's preallocation
+    fraction; an XLA_PYTHON_CLIENT_MEM_FRACTION already set in the environment is kept, e.g. when
+    several grids share one GPU). Returns {run folder: 'done' | 'failed'}."""
+    import subprocess
+    import time as _time
+
+    base = [sys.executable, "-m", "experiments.run", *_strip_jobs(argv)]
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.9 / jobs, 0.75):.3f}")
+    pending, running, status = list(specs), {}, {}
+    while pending or running:
+        while pending and len(running) < jobs:
+            sp = pending.pop(0)
+            logf = open(grid_dir / f"{sp.folder}.log", "a")
+            proc = subprocess.Popen(base + ["--only", sp.folder], cwd=ROOT, env=env,
+                                    stdout=logf, stderr=subprocess.STDOUT)
+            running[sp.folder] = (proc, logf)
+            log(f"[start] {sp.folder} (pid {proc.pid}, log {grid_dir / (sp.folder + '.log')})")
+        for folder, (proc, logf) in list(running.items()):
+            rc = proc.poll()
+            if rc is not None:
+                logf.close()
+                del running[folder]
+                status[folder] = "done" if rc == 0 else "failed"
+                log(f"[{status[folder]}] {folder} (exit {rc})")
+        _time.sleep(1.0)
+    return status
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -682,7 +739,13 @@ def main(argv: list[str] | None = None) -> dict:
     rel_root = Path(args.out_root) if args.out_root else None  # named in entry commands if given
     status: dict[str, str] = {}
     failures = []
-    if not args.summary_only:
+    if args.jobs < 1:
+        raise ValueError(f"--jobs={args.jobs} must be >= 1")
+    if args.jobs > 1 and not args.summary_only:
+        print(f"grid {grid_dir}: {len(specs)} runs, {args.jobs} at a time")
+        status = run_parallel(specs, argv, grid_dir, args.jobs)
+        failures = [(f, RuntimeError("worker failed")) for f, st in status.items() if st == "failed"]
+    elif not args.summary_only:
         import jax
 
         if jax.default_backend() == "cpu" and any(s.preset == "paper" for s in specs):

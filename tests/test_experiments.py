@@ -205,3 +205,29 @@ def test_bad_override_fails_before_training(tmp_path):
     with pytest.raises(ValueError, match="agent.nsteps"):
         xrun.main(argv + ["--set", "agent.nsteps=2"])
     assert not (tmp_path / "bad").exists()
+
+
+def test_parallel_jobs_match_sequential_runs(grid, tmp_path):
+    """--jobs 2 trains the same runs in two worker processes: same per-run metrics as the
+    sequential grid (CPU is deterministic), one log per run, one summary over all of them."""
+    grid_dir, argv, _ = grid
+    out = tmp_path / "par"
+    par_argv = [a if a != str(grid_dir.parent) else str(out) for a in argv] + ["--jobs", "2"]
+    res = xrun.main(par_argv)
+    assert not res["failures"] and set(res["status"].values()) == {"done"}
+    par_dir = out / "g"
+    for e_seq, e_par in zip(json.loads((grid_dir / "summary.json").read_text())["entries"],
+                            res["summary"]["entries"]):
+        assert e_par["runs"] == e_seq["runs"]
+        assert e_par["success_per_seed"] == pytest.approx(e_seq["success_per_seed"])
+        for r in e_par["runs"]:
+            assert (par_dir / f"{r}.log").exists()
+            a = [json.loads(l) for l in (grid_dir / r / "metrics.jsonl").read_text().splitlines()]
+            b = [json.loads(l) for l in (par_dir / r / "metrics.jsonl").read_text().splitlines()]
+            key = "critic/loss" if "ac3" in r else "actor/bc_loss"
+            la = [x[key] for x in a if x["kind"] == "train"]
+            lb = [x[key] for x in b if x["kind"] == "train"]
+            assert la and la == pytest.approx(lb, rel=1e-5)
+    assert "--jobs 2" in res["summary"]["last_invocation"]
+    with pytest.raises(ValueError, match="--jobs"):
+        xrun.main(par_argv[:-1] + ["0"])

@@ -84,6 +84,8 @@ def main():
     ap.add_argument("--iterations", type=int, default=4, help="timed full iterations")
     ap.add_argument("--small", action="store_true", help="tiny networks (CPU check)")
     ap.add_argument("--no-iteration", action="store_true", help="update-only numbers")
+    ap.add_argument("--no-collect-only", action="store_true",
+                    help="skip the collect-only iteration (one compile less)")
     ap.add_argument("--goal-epochs", type=int, default=0,
                     help="> 0: goal-net pre-training of 1 resample x this many epochs (faster set-up)")
     ap.add_argument("--env-options", default="{}", help="JSON dict for envs.make")
@@ -158,6 +160,10 @@ def main():
         "retraces": tr.trace_count, "compiles": tr.compile_count,
     }
     dump(results, args.out)
+    if args.no_collect_only:
+        print(json.dumps(it), flush=True)
+        print("wrote", args.out)
+        return
     # Collect-only cost: the same iteration with no updates.
     cfg0 = dataclasses.replace(cfg, updates_per_iter=1)
     tr0 = Trainer(cfg0, mk, arrays)
