@@ -106,6 +106,9 @@ class TrainConfig:
     is U = E·num_envs."""
     total_env_steps: int = 200_000
     """Stop after this many env transitions (for method=bc: this many updates)."""
+    max_wall_s: float = 0.0
+    """Also stop once the run's wall-clock passes this many seconds (0: no limit); it then
+    evaluates, checkpoints and writes its summary (``stopped_early: true``) as at the end."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (rows = buffer_size // num_envs per env)."""
     num_demos: int = 10
@@ -194,6 +197,7 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
         v = getattr(cfg, name)
         need(v > 0, f"{name}={v} must be > 0")
     need(cfg.execution in ("ensemble", "open_loop"), f"execution={cfg.execution!r}; allowed: 'ensemble', 'open_loop'")
+    need(cfg.max_wall_s >= 0, f"max_wall_s={cfg.max_wall_s} must be >= 0 (0: no limit)")
     need(cfg.video_episodes >= 0, f"video_episodes={cfg.video_episodes} must be >= 0")
     need(cfg.video_size >= 8, f"video_size={cfg.video_size} must be >= 8")
     need(cfg.frame_stack >= 1, f"frame_stack={cfg.frame_stack} must be >= 1")

@@ -378,16 +378,19 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
 
     if step == 0:
         do_eval(ts, 0)
-    while step < cfg.total_env_steps:
+    stopped_early = False
+    while step < cfg.total_env_steps and not stopped_early:
         ts, m = trainer.iteration(ts, const)
         step += per_iter
+        stopped_early = cfg.max_wall_s > 0 and time.time() - t0 > cfg.max_wall_s
+        final = step >= cfg.total_env_steps or stopped_early
         m = to_python(jax.device_get(m))
         for k, v in m.items():  # window mean, but a window max for the *_max metrics
             acc[k] = max(acc.get(k, -np.inf), v) if k.endswith("_max") else acc.get(k, 0.0) + v
         n_acc += 1
         if bar is not None:
             bar.update(per_iter)
-        if step >= next_log or step >= cfg.total_env_steps:
+        if step >= next_log or final:
             now = time.time()
             dt = max(now - t_log, 1e-9)
             upd = int(ts.agent.updates)
@@ -415,15 +418,17 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
             acc, n_acc = {}, 0
             t_log, step_log, upd_log = now, step, upd
             next_log = (step // cfg.log_every + 1) * cfg.log_every
-        if step >= next_eval or step >= cfg.total_env_steps:
+        if step >= next_eval or final:
             do_eval(ts, step)
             next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
-        if step >= next_ckpt or step >= cfg.total_env_steps:
+        if step >= next_ckpt or final:
             ckpt.save(step, (ts, const), to_dict(cfg), {"env_steps": int(ts.env_steps),
                                                          "updates": int(ts.agent.updates)})
             next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     if bar is not None:
         bar.close()
+    if stopped_early:
+        log(f"stopped at step {step} of {cfg.total_env_steps}: max_wall_s={cfg.max_wall_s} reached")
     if cfg.video_episodes > 0 and write_video is not None:
         rec = jax.device_get(trainer.record(ts, const, jax.random.fold_in(k_eval, -1), make_batch_env))
         video_dir = run_dir / "videos"
@@ -439,7 +444,7 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         "wall_s": time.time() - t0, "final_success_rate": last_eval.get("eval/success_rate"),
         "success_last3_mean": float(np.mean(last3)) if last3 else None,
         "device": jax.devices()[0].device_kind, "retraces": trainer.trace_count,
-        "compiles": trainer.compile_count,
+        "compiles": trainer.compile_count, "stopped_early": stopped_early,
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

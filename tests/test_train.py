@@ -203,3 +203,16 @@ def test_pixel_training_smoke(tmp_path):
     assert all(np.isfinite(np.asarray(v)).all() for v in m.values())
     ev = tr.evaluate(ts, const, jax.random.PRNGKey(1))
     assert float(ev["eval/success_rate"]) == 1.0  # every probe episode succeeds
+
+
+def test_max_wall_s_stops_early_with_eval_and_checkpoint(probe, tmp_path):
+    env, mk, demos = probe
+    cfg = tiny_config(tmp_path, total_env_steps=4000, max_wall_s=1e-6)
+    summary = train(cfg, mk, demos, log=lambda s: None)
+    assert summary["stopped_early"] is True
+    per_iter = cfg.num_envs * cfg.env_steps_per_iter
+    assert summary["env_steps"] == per_iter  # one iteration, then the clock stops it
+    rows = [json.loads(l) for l in (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "eval"] == [0, per_iter]
+    ck = Path(cfg.run_dir) / "checkpoints"
+    assert sorted(int(p.name) for p in ck.iterdir() if p.name.isdigit()) == [per_iter]
