@@ -120,15 +120,18 @@ class Agent:
         )
 
     # ---- one update --------------------------------------------------------------------------
-    def update(self, state: AgentState, batch, key: jax.Array) -> tuple[AgentState, dict]:
+    def update(self, state: AgentState, batch, key: jax.Array,
+               actor_batch=None) -> tuple[AgentState, dict]:
         """One gradient step of critic and actor, then the soft target update. ``batch`` has
-        normalised observations. ``cfg.fused_update`` picks the fused (simultaneous) or the
-        sequential (critic first) form; both compute the same losses."""
+        normalised observations; ``actor_batch`` (same structure, optional) is the actor's own
+        batch (``cfg.actor_batch == 'success'``), else the actor uses ``batch``.
+        ``cfg.fused_update`` picks the fused (simultaneous) or the sequential (critic first)
+        form; both compute the same losses."""
         if self.use_critic and self.cfg.fused_update:
-            return self._update_fused(state, batch, key)
-        return self._update_sequential(state, batch, key)
+            return self._update_fused(state, batch, key, actor_batch)
+        return self._update_sequential(state, batch, key, actor_batch)
 
-    def fused_grads(self, state: AgentState, batch, key: jax.Array):
+    def fused_grads(self, state: AgentState, batch, key: jax.Array, actor_batch=None):
         """Gradients of the fused update: (critic grads, actor grads, metrics).
 
         1. π on [s; s'] in one actor forward (both use the current actor; only the s half
@@ -138,8 +141,9 @@ class Agent:
            themselves: copy 0 scores the executed chunk (TD loss, parameter gradients), copy 1
            scores π(s) (actor's Q term: gradients reach π(s) only)."""
         cfg = self.cfg
-        n = batch.actions.shape[0]
-        obs_all = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch.obs, batch.next_obs)
+        ab = batch if actor_batch is None else actor_batch
+        n = ab.actions.shape[0]
+        obs_all = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ab.obs, batch.next_obs)
         pred_all, actor_vjp = jax.vjp(lambda p: self.actor_apply(p, obs_all), state.actor)
         pred, next_a = pred_all[:n], pred_all[n:]
         y = losses.critic_target(self.critic_apply, state.critic_target, next_a, batch, key, cfg)
@@ -147,9 +151,13 @@ class Agent:
         def joint(critic_params, pred):
             pair = jax.tree.map(lambda p: jnp.stack([p, jax.lax.stop_gradient(p)]), critic_params)
             acts = jnp.stack([batch.actions, pred])
-            q = jax.vmap(self.critic_apply, in_axes=(0, None, 0))(pair, batch.obs, acts)  # [2, 2, N]
+            if actor_batch is None:  # both copies score the same states
+                q = jax.vmap(self.critic_apply, in_axes=(0, None, 0))(pair, batch.obs, acts)
+            else:
+                obs2 = jax.tree.map(lambda a, b: jnp.stack([a, b]), batch.obs, ab.obs)
+                q = jax.vmap(self.critic_apply)(pair, obs2, acts)  # [2 copies, 2 twins, N]
             l_c, m_c = losses.td_loss(q[0], y, batch.valid)
-            l_a, m_a = losses.actor_objective(pred, q[1].min(0), batch, cfg, cfg.lambda_q)
+            l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, cfg.lambda_q)
             return l_c + l_a, {**m_c, **m_a}
 
         (_, metrics), (g_c, g_pred) = jax.value_and_grad(joint, argnums=(0, 1), has_aux=True)(
@@ -158,8 +166,9 @@ class Agent:
         (g_a,) = actor_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
         return g_c, g_a, metrics
 
-    def _update_fused(self, state: AgentState, batch, key: jax.Array) -> tuple[AgentState, dict]:
-        g_c, g_a, metrics = self.fused_grads(state, batch, key)
+    def _update_fused(self, state: AgentState, batch, key: jax.Array,
+                      actor_batch=None) -> tuple[AgentState, dict]:
+        g_c, g_a, metrics = self.fused_grads(state, batch, key, actor_batch)
         upd, critic_opt = self.critic_tx.update(g_c, state.critic_opt, state.critic)
         critic = optax.apply_updates(state.critic, upd)
         upd, actor_opt = self.actor_tx.update(g_a, state.actor_opt, state.actor)
@@ -173,7 +182,8 @@ class Agent:
         )
         return new, metrics
 
-    def _update_sequential(self, state: AgentState, batch, key: jax.Array) -> tuple[AgentState, dict]:
+    def _update_sequential(self, state: AgentState, batch, key: jax.Array,
+                           actor_batch=None) -> tuple[AgentState, dict]:
         """Critic step (n-step TD), then actor step against the updated critic."""
         metrics = {}
         critic, critic_opt, target = state.critic, state.critic_opt, state.critic_target
@@ -186,7 +196,7 @@ class Agent:
             metrics.update(m_c)
             metrics["critic/grad_norm"] = optax.global_norm(g_c)
         (_, m_a), g_a = jax.value_and_grad(self._actor_loss, has_aux=True)(
-            state.actor, critic, batch
+            state.actor, critic, batch if actor_batch is None else actor_batch
         )
         upd, actor_opt = self.actor_tx.update(g_a, state.actor_opt, state.actor)
         actor = optax.apply_updates(state.actor, upd)

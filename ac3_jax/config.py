@@ -60,6 +60,11 @@ class AgentConfig:
     norm ('sum')."""
     max_grad_norm: float = 0.0
     """Global-norm gradient clipping; 0 disables (the paper clips nothing)."""
+    actor_batch: Literal["shared", "success"] = "shared"
+    """Where the actor's samples come from. 'shared': the critic's batch, with the actor loss
+    averaged over its B_succ successful samples (PAPER.md's masked form). 'success': a batch of
+    its own, batch_size samples drawn from successful episodes only (demos and successful online
+    episodes) — the paper's separate buffer B_succ (ac3_paper.tex, "Actor Update")."""
     fused_update: bool = True
     """One fused pass per update: the actor runs once on [s; s'], and the critic's TD pass and
     the actor's Q pass share one twin-critic forward/backward, so the actor's Q gradient comes
@@ -181,6 +186,9 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     for name in ("hidden", "gru", "feature_dim", "goal_dim"):
         v = getattr(cfg.network, name)
         need(v >= 1, f"network.{name}={v} must be >= 1")
+    need(a.actor_batch in ("shared", "success"), f"agent.actor_batch={a.actor_batch!r}; allowed: 'shared', 'success'")
+    need(not (a.actor_on_all and a.actor_batch == "success"),
+         "agent.actor_on_all=True needs agent.actor_batch='shared' (a success-only actor batch has no other transitions)")
     need(a.bc_reduction in ("mean", "sum"), f"agent.bc_reduction={a.bc_reduction!r}; allowed: 'mean', 'sum'")
     need(r.shaping in ("none", "constant", "linear"), f"reward.shaping={r.shaping!r}; allowed: 'none', 'constant', 'linear'")
     for name in ("anchor_interval", "goal_resamples", "goal_epochs", "goal_batch", "negs_per_pos"):

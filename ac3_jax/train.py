@@ -219,9 +219,12 @@ class Trainer:
         a = self.cfg.agent
         if self.cfg.method == "bc":
             return None
-        return replay.prepare_mixed(online, const.demos, a.chunk_len, a.nstep, self.cfg.merged_batch)
+        merged = self.cfg.merged_batch or a.actor_batch == "success"
+        return replay.prepare_mixed(online, const.demos, a.chunk_len, a.nstep, merged)
 
-    def _sample(self, online, const, key, tables=None):
+    def _sample(self, online, const, key, tables=None, success_only: bool = False):
+        """A normalised (and, for pixels, augmented) batch; ``success_only``: every sample from a
+        successful episode (the actor's own batch for agent.actor_batch='success')."""
         cfg, a = self.cfg, self.cfg.agent
         if cfg.method == "bc":
             batch = replay.sample(const.demos, key, a.batch_size, a.chunk_len, a.nstep,
@@ -230,7 +233,7 @@ class Trainer:
             batch = replay.sample_mixed(
                 online, const.demos, key, a.batch_size, a.chunk_len, a.nstep,
                 demo_fraction=None if cfg.demo_fraction < 0 else cfg.demo_fraction,
-                success_only_fraction=0.5 if cfg.merged_batch else None,
+                success_only_fraction=1.0 if success_only else (0.5 if cfg.merged_batch else None),
                 frame_stack=self.frame_stack, tables=tables,
             )
         obs, next_obs = const.obs_norm(batch.obs), const.obs_norm(batch.next_obs)
@@ -244,9 +247,12 @@ class Trainer:
         return batch.replace(obs=obs, next_obs=next_obs)
 
     def _update_step(self, ts: TrainState, const: Constants, tables=None):
-        key, k_s, k_u = jax.random.split(ts.key, 3)
+        key, k_s, k_u, k_a = jax.random.split(ts.key, 4)
         batch = self._sample(ts.online, const, k_s, tables)
-        agent, m = self.agent.update(ts.agent, batch, k_u)
+        actor_batch = None
+        if self.cfg.method == "ac3" and self.cfg.agent.actor_batch == "success":
+            actor_batch = self._sample(ts.online, const, k_a, tables, success_only=True)
+        agent, m = self.agent.update(ts.agent, batch, k_u, actor_batch)
         m["batch/valid_frac"] = batch.valid.mean()
         m["batch/success_frac"] = jnp.logical_and(batch.valid, batch.success).mean()
         return ts.replace(agent=agent, key=key), (m, batch)

@@ -66,6 +66,28 @@ def test_fused_gradients_equal_separate_losses():
     assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(bc_only)))
 
 
+def test_fused_gradients_with_own_actor_batch():
+    """agent.actor_batch='success': the critic's TD loss on one batch, the actor's BC + Q terms on
+    another (the successful-episode batch), in the same fused pass."""
+    agent = _agent(actor_batch="success")
+    batch = _batch(jax.random.PRNGKey(5))
+    ab = _batch(jax.random.PRNGKey(6))
+    ab = ab.replace(success=jnp.ones((N,), bool))
+    state = agent.init(jax.random.PRNGKey(1), batch.obs)
+    key = jax.random.PRNGKey(2)
+    g_c, g_a, m = jax.jit(agent.fused_grads)(state, batch, key, ab)
+    _, ref_c = jax.value_and_grad(agent._critic_loss, has_aux=True)(
+        state.critic, state.critic_target, state.actor, batch, key)
+    (_, m_a), ref_a = jax.value_and_grad(agent._actor_loss, has_aux=True)(state.actor, state.critic, ab)
+    for got, ref in ((g_c, ref_c), (g_a, ref_a)):
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+    assert float(m["actor/b_succ"]) == float(ab.valid.sum()) == float(m_a["actor/b_succ"])
+    # and it differs from using the critic's batch for the actor
+    g_shared = agent.fused_grads(state, batch, key)[1]
+    assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(g_shared)))
+
+
 def test_fused_and_sequential_updates_are_both_finite_and_change_params():
     batch = _batch(jax.random.PRNGKey(3))
     for fused in (True, False):
@@ -109,6 +131,12 @@ def test_bad_network_dtype_is_refused():
     from ac3_jax.config import TrainConfig, validate
     cfg = TrainConfig(network=dataclasses.replace(NetworkConfig(), dtype="float16"))
     with pytest.raises(ValueError, match="network.dtype"):
+        validate(cfg)
+    cfg = TrainConfig(agent=AgentConfig(actor_batch="succ"))
+    with pytest.raises(ValueError, match="agent.actor_batch"):
+        validate(cfg)
+    cfg = TrainConfig(agent=AgentConfig(actor_batch="success", actor_on_all=True))
+    with pytest.raises(ValueError, match="actor_on_all"):
         validate(cfg)
 
 

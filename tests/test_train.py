@@ -216,3 +216,14 @@ def test_max_wall_s_stops_early_with_eval_and_checkpoint(probe, tmp_path):
     assert [r["step"] for r in rows if r["kind"] == "eval"] == [0, per_iter]
     ck = Path(cfg.run_dir) / "checkpoints"
     assert sorted(int(p.name) for p in ck.iterdir() if p.name.isdigit()) == [per_iter]
+
+
+def test_actor_batch_success_draws_only_successful_samples(probe, tmp_path):
+    env, mk, demos = probe
+    base = tiny_config(tmp_path)
+    cfg = dataclasses.replace(base, agent=dataclasses.replace(base.agent, actor_batch="success"))
+    train(cfg, mk, demos, log=lambda s: None)
+    rows = [json.loads(l) for l in (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()]
+    tr = [r for r in rows if r["kind"] == "train"]
+    # every actor sample is a valid one from a successful episode (demos at least)
+    assert tr and all(r["actor/b_succ"] == cfg.agent.batch_size for r in tr)
