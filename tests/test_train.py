@@ -9,6 +9,7 @@ import subprocess
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -219,11 +220,24 @@ def test_max_wall_s_stops_early_with_eval_and_checkpoint(probe, tmp_path):
 
 
 def test_actor_batch_success_draws_only_successful_samples(probe, tmp_path):
+    """With every online episode marked failed, the actor's own batch comes from the demos only
+    (all successful), while the critic's batch still holds online samples."""
     env, mk, demos = probe
-    base = tiny_config(tmp_path)
-    cfg = dataclasses.replace(base, agent=dataclasses.replace(base.agent, actor_batch="success"))
+    base = tiny_config(tmp_path, total_env_steps=64)
+    cfg = dataclasses.replace(base, agent=dataclasses.replace(base.agent, actor_batch="success",
+                                                              batch_size=64))
+    tr = Trainer(cfg, mk, demos)
+    ts, const, _ = tr.init(jax.random.PRNGKey(0))
+    for _ in range(4):
+        ts, _ = tr.iteration(ts, const)
+    online = ts.online.replace(success_table=jnp.zeros_like(ts.online.success_table))
+    tables = tr._tables(online, const)
+    key = jax.random.PRNGKey(3)
+    actor_b = tr._sample(online, const, key, tables, success_only=True)
+    critic_b = tr._sample(online, const, key, tables)
+    assert bool(jnp.all(actor_b.valid & actor_b.success)) and bool(jnp.all(actor_b.source == 1))
+    assert bool(jnp.any(critic_b.source == 0)) and not bool(jnp.all(critic_b.success))
+    # and the whole loop runs with it: every actor sample counts in B_succ
     train(cfg, mk, demos, log=lambda s: None)
     rows = [json.loads(l) for l in (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()]
-    tr = [r for r in rows if r["kind"] == "train"]
-    # every actor sample is a valid one from a successful episode (demos at least)
-    assert tr and all(r["actor/b_succ"] == cfg.agent.batch_size for r in tr)
+    assert all(r["actor/b_succ"] == 64 for r in rows if r["kind"] == "train")
