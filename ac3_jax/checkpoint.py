@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: signature from leaf key paths (1 used the treedef repr, see _signature)
 
 
 class CheckpointError(ValueError):
@@ -26,8 +26,14 @@ class CheckpointError(ValueError):
 
 
 def _signature(tree: Any) -> str:
-    leaves, treedef = jax.tree.flatten(tree)
-    desc = str(treedef) + "|" + ";".join(f"{np.shape(l)}:{np.asarray(l).dtype if not hasattr(l, 'dtype') else l.dtype}" for l in leaves)
+    """Hash of every leaf's key path, shape and dtype. Not the treedef's repr: MJX's Contact
+    keeps static NumPy fields whose repr holds object addresses, which differ between processes
+    (format 1 used the repr, so a saucepan run could not resume in a new process)."""
+    with_path, _ = jax.tree_util.tree_flatten_with_path(tree)
+    desc = ";".join(
+        f"{jax.tree_util.keystr(p)}={np.shape(l)}:{l.dtype if hasattr(l, 'dtype') else np.asarray(l).dtype}"
+        for p, l in with_path
+    )
     return hashlib.sha256(desc.encode()).hexdigest()
 
 

@@ -155,3 +155,22 @@ def test_checkpoint_round_trip_with_zero_size_leaves(tmp_path):
     for k in tree:
         assert got[k].shape == tree[k].shape and got[k].dtype == tree[k].dtype
         np.testing.assert_array_equal(np.asarray(got[k], np.float32), np.asarray(tree[k], np.float32))
+
+
+def test_checkpoint_signature_is_stable_across_processes_for_mjx_states():
+    """The signature must not depend on object addresses: MJX's Contact holds static NumPy
+    fields whose repr does (a saucepan run once could not resume in a new process)."""
+    import subprocess
+    import sys
+    code = (
+        "import jax; from envs.registry import make; from envs.core import BatchEnv; "
+        "from ac3_jax.checkpoint import _signature; "
+        "s = jax.eval_shape(BatchEnv(make('reach_target_dual'), 2).reset, jax.random.PRNGKey(0)); "
+        "print('SIG', _signature(s))"
+    )
+    sigs = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             env={**__import__('os').environ, "JAX_PLATFORMS": "cpu"})
+        sigs.append([l for l in out.stdout.splitlines() if l.startswith("SIG")][0])
+    assert sigs[0] == sigs[1]

@@ -16,6 +16,7 @@ import pytest
 from ac3_jax import config as cfg_lib
 from ac3_jax.checkpoint import Checkpointer, CheckpointError
 from ac3_jax.config import AgentConfig, NetworkConfig, RewardConfig, TrainConfig, validate
+from ac3_jax.checkpoint import FORMAT_VERSION
 from ac3_jax.train import Trainer, train
 
 from tests.probe_utils import make_benv, probe_demos, tiny_config
@@ -98,7 +99,7 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
     target = tr.init(jax.random.PRNGKey(0))[:2]
     la, meta = _leaves(run_a, 48, target)
     lb, _ = _leaves(run_b, 48, target)
-    assert meta["config"]["task"] == "probe_countdown" and meta["format_version"] == 1
+    assert meta["config"]["task"] == "probe_countdown" and meta["format_version"] == FORMAT_VERSION
     assert len(la) == len(lb)
     for x, y in zip(la, lb):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
