@@ -55,9 +55,10 @@ class AgentConfig:
     actor_on_all: bool = False
     """Ablation: train the actor on all transitions instead of successful ones only."""
     batch_size: int = 256
-    bc_reduction: Literal["mean", "sum"] = "mean"
-    """BC loss: mean squared error over the chunk's C·A entries ('mean', our choice) or the squared
-    norm ('sum')."""
+    bc_reduction: Literal["mean", "sum"] = "sum"
+    """BC loss per sample: the squared norm ‖π(s) − A‖² over the chunk's C·A entries ('sum', the
+    paper's equation) or their mean ('mean', which weakens BC against λ_Q·Q by a factor C·A;
+    see experiments/NOTES.md)."""
     max_grad_norm: float = 0.0
     """Global-norm gradient clipping; 0 disables (the paper clips nothing)."""
     actor_batch: Literal["shared", "success"] = "shared"
