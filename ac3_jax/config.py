@@ -113,8 +113,9 @@ class TrainConfig:
     total_env_steps: int = 200_000
     """Stop after this many env transitions (for method=bc: this many updates)."""
     max_wall_s: float = 0.0
-    """Also stop once the run's wall-clock passes this many seconds (0: no limit); it then
-    evaluates, checkpoints and writes its summary (``stopped_early: true``) as at the end."""
+    """Also stop once this process's wall-clock (start-up and compilation included) passes this
+    many seconds (0: no limit); it then evaluates, checkpoints and writes its summary
+    (``stopped_early: true``) as at the end. A resumed attempt gets the budget afresh."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (rows = buffer_size // num_envs per env)."""
     num_demos: int = 10
