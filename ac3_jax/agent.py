@@ -166,49 +166,50 @@ class Agent:
         (g_a,) = actor_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
         return g_c, g_a, metrics
 
-    def _update_fused(self, state: AgentState, batch, key: jax.Array,
-                      actor_batch=None) -> tuple[AgentState, dict]:
-        g_c, g_a, metrics = self.fused_grads(state, batch, key, actor_batch)
-        upd, critic_opt = self.critic_tx.update(g_c, state.critic_opt, state.critic)
-        critic = optax.apply_updates(state.critic, upd)
-        upd, actor_opt = self.actor_tx.update(g_a, state.actor_opt, state.actor)
-        actor = optax.apply_updates(state.actor, upd)
-        metrics["critic/grad_norm"] = optax.global_norm(g_c)
-        metrics["actor/grad_norm"] = optax.global_norm(g_a)
-        target = optax.incremental_update(critic, state.critic_target, self.cfg.tau)
-        new = state.replace(
+    @staticmethod
+    def _step(tx, grads, opt_state, params):
+        """One optimiser step: (new params, new optimiser state)."""
+        upd, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, upd), opt_state
+
+    def _finish(self, state: AgentState, actor, actor_opt, critic, critic_opt) -> AgentState:
+        """Soft target update (µ = tau) and the new state."""
+        target = state.critic_target
+        if self.use_critic:
+            target = optax.incremental_update(critic, target, self.cfg.tau)
+        return state.replace(
             actor=actor, critic=critic, critic_target=target, actor_opt=actor_opt,
             critic_opt=critic_opt, updates=state.updates + 1,
         )
-        return new, metrics
+
+    def _update_fused(self, state: AgentState, batch, key: jax.Array,
+                      actor_batch=None) -> tuple[AgentState, dict]:
+        g_c, g_a, metrics = self.fused_grads(state, batch, key, actor_batch)
+        critic, critic_opt = self._step(self.critic_tx, g_c, state.critic_opt, state.critic)
+        actor, actor_opt = self._step(self.actor_tx, g_a, state.actor_opt, state.actor)
+        metrics["critic/grad_norm"] = optax.global_norm(g_c)
+        metrics["actor/grad_norm"] = optax.global_norm(g_a)
+        return self._finish(state, actor, actor_opt, critic, critic_opt), metrics
 
     def _update_sequential(self, state: AgentState, batch, key: jax.Array,
                            actor_batch=None) -> tuple[AgentState, dict]:
         """Critic step (n-step TD), then actor step against the updated critic."""
         metrics = {}
-        critic, critic_opt, target = state.critic, state.critic_opt, state.critic_target
+        critic, critic_opt = state.critic, state.critic_opt
         if self.use_critic:
             (_, m_c), g_c = jax.value_and_grad(self._critic_loss, has_aux=True)(
-                critic, target, state.actor, batch, key
+                critic, state.critic_target, state.actor, batch, key
             )
-            upd, critic_opt = self.critic_tx.update(g_c, critic_opt, critic)
-            critic = optax.apply_updates(critic, upd)
+            critic, critic_opt = self._step(self.critic_tx, g_c, critic_opt, critic)
             metrics.update(m_c)
             metrics["critic/grad_norm"] = optax.global_norm(g_c)
         (_, m_a), g_a = jax.value_and_grad(self._actor_loss, has_aux=True)(
             state.actor, critic, batch if actor_batch is None else actor_batch
         )
-        upd, actor_opt = self.actor_tx.update(g_a, state.actor_opt, state.actor)
-        actor = optax.apply_updates(state.actor, upd)
+        actor, actor_opt = self._step(self.actor_tx, g_a, state.actor_opt, state.actor)
         metrics.update(m_a)
         metrics["actor/grad_norm"] = optax.global_norm(g_a)
-        if self.use_critic:
-            target = optax.incremental_update(critic, target, self.cfg.tau)
-        new = state.replace(
-            actor=actor, critic=critic, critic_target=target, actor_opt=actor_opt,
-            critic_opt=critic_opt, updates=state.updates + 1,
-        )
-        return new, metrics
+        return self._finish(state, actor, actor_opt, critic, critic_opt), metrics
 
     # ---- acting --------------------------------------------------------------------------------
     def act(self, params, obs: Obs, key: jax.Array, explore: bool) -> jax.Array:

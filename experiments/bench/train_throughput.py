@@ -105,11 +105,12 @@ def main():
             raise SystemExit(f"--variants: {v!r} is not DTYPE:ORDER with DTYPE in (float32, bfloat16) "
                              "and ORDER in (fused, sequential)")
         variants.append((dtype, order == "fused"))
+    preset_cfg = load_preset(args.preset)
     for vi, (dtype, fused) in enumerate(variants):
         sizes = args.batch_sizes if vi == 0 or args.variant_batch_sizes is None else args.variant_batch_sizes
         for bs in sizes:
-            base_agent = small.get("agent", load_preset(args.preset).agent)
-            base_net = small.get("network", load_preset(args.preset).network)
+            base_agent = small.get("agent", preset_cfg.agent)
+            base_net = small.get("network", preset_cfg.network)
             agent = dataclasses.replace(base_agent, batch_size=bs, fused_update=fused)
             net = dataclasses.replace(base_net, dtype=dtype)
             ov = dict(small, agent=agent, network=net, reward=RewardConfig(shaping="none"))
