@@ -87,6 +87,15 @@ def smoothed(x):
         return np.where(den > 0, num / den, np.nan)
 
 
+def finish(fig, ax, title, name):
+    """Label one overlay axis (x: the chosen abscissa), legend, grid, then save the figure."""
+    ax.set_xlabel(xlabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save(fig, name)
+
+
 def save(fig, name):
     path = out_dir / name
     fig.savefig(path, dpi=110, bbox_inches="tight")
@@ -140,11 +149,7 @@ for r in runs:
     if v.size:
         ax.plot(s, smoothed(v), "o-", ms=3, color=r["color"], label=r["label"])
 ax.set_ylim(-0.05, 1.05)
-ax.set_xlabel(xlabel)
-ax.set_title("eval success rate")
-ax.legend(fontsize=8)
-ax.grid(alpha=0.3)
-save(fig, "compare_eval_success.png")
+finish(fig, ax, "eval success rate", "compare_eval_success.png")
 
 # %% [markdown]
 # ## Critic action gradient: head / tail
@@ -166,11 +171,7 @@ for r in runs:
 ax.axhline(1.0, color="gray", ls=":")
 if any_positive:
     ax.set_yscale("log")
-ax.set_xlabel(xlabel)
-ax.set_title("‖dQ/da‖ head (k < n) / tail (k ≥ n)")
-ax.legend(fontsize=8)
-ax.grid(alpha=0.3)
-save(fig, "compare_grad_ratio.png")
+finish(fig, ax, "‖dQ/da‖ head (k < n) / tail (k ≥ n)", "compare_grad_ratio.png")
 
 # %% [markdown]
 # ## TD error
@@ -182,11 +183,7 @@ for r in runs:
     if v.size:
         ax.plot(s, smoothed(v), color=r["color"], label=r["label"])
 ax.set_yscale("log")
-ax.set_xlabel(xlabel)
-ax.set_title("mean |TD error|")
-ax.legend(fontsize=8)
-ax.grid(alpha=0.3)
-save(fig, "compare_td_abs.png")
+finish(fig, ax, "mean |TD error|", "compare_td_abs.png")
 
 # %% [markdown]
 # ## Summary → `compare_summary.json`
