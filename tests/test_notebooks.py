@@ -144,6 +144,24 @@ def test_q_diagnostics_notebook(smoke_run, tmp_path, kernel_env):
     assert len(ck["grad_norm_per_position"]) == 4  # C = 4 in the smoke preset
 
 
+def test_q_diagnostics_script_mode(smoke_run, tmp_path, monkeypatch):
+    """``--script`` (no Jupyter, for the GPU image) runs the same cells with the same parameters:
+    the same figures and the same diagnostics numbers as the notebook test above computes."""
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "diag_script"
+    with pytest.raises(ValueError, match="unknown parameter"):
+        runner.execute_script("q_diagnostics", {"run_dirr": str(smoke_run)})
+    out_dir = runner.execute_script(
+        "q_diagnostics", {"run_dir": str(smoke_run), "out_dir": str(out), "max_states": 16})
+    assert out_dir == out.resolve()
+    for f in Q_FIGS:
+        assert _is_png(out / f), f
+    d = json.loads((out / "diagnostics.json").read_text())
+    assert d["figures"] == sorted(Q_FIGS)
+    assert d["checkpoint"]["num_states"] == 16  # the injected value, not the default 256
+    assert _finite(d["final_target_q_max"]) and _finite(d["checkpoint"]["q_pi_mean"])
+
+
 def test_compare_runs_notebook(smoke_run, tmp_path, kernel_env):
     runs = []
     for name, blow_up in (("a", False), ("b", True)):

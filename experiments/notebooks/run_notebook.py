@@ -5,6 +5,8 @@
         --param 'run_dirs=["runs/n1", "runs/n4"]' --param 'labels=["n=1", "n=4"]' \
         --param out_dir=runs/compare_n
     python experiments/notebooks/run_notebook.py --build     # .ipynb from the percent-format .py
+    python experiments/notebooks/run_notebook.py q_diagnostics --script --param run_dir=runs/x
+                                                              # no Jupyter: run the .py twin
 
 NAME is a notebook in this folder (``q_diagnostics``, ``compare_runs``) or a path to an .ipynb.
 ``--param KEY=VALUE``: VALUE is read as a Python literal (numbers, lists, None, True) and
@@ -44,11 +46,9 @@ _PROBE = "__RUN_NOTEBOOK_OUT_DIR__="
 _CELL = re.compile(r"^# %%(?P<md> \[markdown\])?(?P<rest>.*)$")
 
 
-def py_to_notebook(path: Path):
-    """Parse a jupytext-style percent-format script (``# %%`` code cells, ``# %% [markdown]``
-    cells whose lines start with ``#``, optional ``tags=["..."]``) into an nbformat v4 notebook."""
-    import nbformat
-
+def parse_cells(path: Path) -> list[dict]:
+    """Cells of a jupytext-style percent-format script (``# %%`` code cells, ``# %% [markdown]``
+    cells whose lines start with ``#``, optional ``tags=["..."]``): {md, lines, tags} each."""
     cells, cur = [], None
     for line in Path(path).read_text().splitlines():
         m = _CELL.match(line)
@@ -64,6 +64,14 @@ def py_to_notebook(path: Path):
         cur["lines"].append(line)
     if cur is not None:
         cells.append(cur)
+    return cells
+
+
+def py_to_notebook(path: Path):
+    """The percent-format script ``path`` as an nbformat v4 notebook."""
+    import nbformat
+
+    cells = parse_cells(path)
     nb = nbformat.v4.new_notebook()
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     nb.metadata["language_info"] = {"name": "python"}
@@ -139,6 +147,33 @@ def inject_parameters(nb, params: dict[str, Any]):
 
 
 # ---- execution ------------------------------------------------------------------------------
+def execute_script(name: str, params: dict[str, Any] | None = None) -> Path | None:
+    """Run the percent-format twin ``<name>.py`` in this process, no Jupyter needed (for a
+    machine without nbclient, e.g. the GPU image): the code cells in order, ``params`` assigned
+    after the ``parameters`` cell's defaults exactly as for the notebook. Figures are written
+    as files (matplotlib's Agg backend); returns the notebook's ``out_dir``."""
+    path = HERE / f"{Path(name).stem}.py"
+    if not path.exists():
+        raise FileNotFoundError(f"notebook script {path} not found (known: {list(NOTEBOOKS)})")
+    params = dict(params or {})
+    cells = [c for c in parse_cells(path) if not c["md"]]
+    tagged = [c for c in cells if "parameters" in c["tags"]]
+    if not tagged:
+        raise ValueError(f"{path.name} has no cell tagged 'parameters'")
+    defaults = set(re.findall(r"^([A-Za-z_]\w*)\s*=", "\n".join(tagged[0]["lines"]), re.M))
+    unknown = sorted(set(params) - defaults)
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown}; this notebook takes {sorted(defaults)}")
+    tagged[0]["lines"] = tagged[0]["lines"] + [f"{k} = {_literal(v)}" for k, v in params.items()]
+    source = "\n".join("\n".join(c["lines"]) for c in cells)
+    os.environ.setdefault("AC3_JAX_ROOT", str(ROOT))
+    os.environ["MPLBACKEND"] = "Agg"
+    scope: dict[str, Any] = {"__name__": "__main__", "__file__": str(path)}
+    exec(compile(source, str(path), "exec"), scope)
+    out_dir = scope.get("out_dir")
+    return Path(out_dir).resolve() if out_dir is not None else None
+
+
 def resolve_notebook(name: str | os.PathLike) -> Path:
     p = Path(name)
     if p.suffix == ".ipynb" and p.exists():
@@ -199,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=int, default=1800, help="seconds per cell")
     ap.add_argument("--kernel", default="python3")
     ap.add_argument("--build", action="store_true", help="regenerate the .ipynb files from the .py twins")
+    ap.add_argument("--script", action="store_true",
+                    help="run the .py twin in this process instead of the notebook (no Jupyter needed)")
     args = ap.parse_args(argv)
     if args.build:
         for p in build():
@@ -208,6 +245,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.notebook:
         ap.error("a notebook name is needed (or --build)")
     params = dict(parse_param(p) for p in args.param)
+    if args.script:
+        out_dir = execute_script(args.notebook, params)
+        print(f"ran {args.notebook} as a script; outputs in: {out_dir}")
+        return 0
     dest, out_dir = execute_notebook(args.notebook, params, output=args.output,
                                      timeout=args.timeout, kernel_name=args.kernel)
     print(f"executed notebook: {dest}")

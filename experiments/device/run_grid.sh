@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# One device call = one grid (see experiments/device/README.md):
+#   1. train the grid (experiments.run) under a hard deadline, logging GPU utilisation;
+#   2. run the q_diagnostics notebook as a script (no Jupyter on the GPU image) on every AC3 run
+#      that left a checkpoint, all in parallel, under a second deadline;
+#   3. pack the grid folder without its checkpoints into $OUT/<name>.tgz, because the device
+#      returns at most 8 files.
+# Usage: experiments/device/run_grid.sh NAME TRAIN_DEADLINE_S DIAG_DEADLINE_S -- <experiments.run args>
+# Set each run's --set max_wall_s a minute below TRAIN_DEADLINE_S so the runs stop themselves
+# (final eval, checkpoint, summary); the deadline is the safety net.
+set -u
+if [ $# -lt 4 ] || [ "$4" != "--" ]; then
+  echo "usage: $0 NAME TRAIN_DEADLINE_S DIAG_DEADLINE_S -- <experiments.run args>" >&2; exit 2
+fi
+name=$1; train_deadline=$2; diag_deadline=$3; shift 4
+: "${OUT:?OUT must name the folder whose files come back}"
+export PYTHONUNBUFFERED=1 MPLBACKEND=Agg
+grid=experiments/results/$name
+mkdir -p "$OUT" "$grid"
+pack() { tar czf "$OUT/$name.tgz" --exclude=checkpoints -C experiments/results "$name"; ls -la "$OUT"; }
+trap pack EXIT
+
+nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 20 > "$grid/nvidia_smi.csv" 2>&1 &
+smi=$!
+t0=$(date +%s)
+timeout --kill-after=20 "$train_deadline" python -m experiments.run --name "$name" "$@" > "$grid/grid.log" 2>&1
+echo "grid exit $? after $(( $(date +%s) - t0 )) s" | tee -a "$grid/grid.log"
+kill $smi 2>/dev/null
+
+t1=$(date +%s)
+for run in "$grid"/*/; do
+  [ -d "$run/checkpoints" ] && grep -q '"method": "ac3"' "$run/config.json" 2>/dev/null || continue
+  timeout --kill-after=10 "$diag_deadline" python experiments/notebooks/run_notebook.py q_diagnostics \
+    --script --param "run_dir=$run" > "$run/diagnostics.log" 2>&1 &
+done
+wait
+echo "diagnostics done after $(( $(date +%s) - t1 )) s" | tee -a "$grid/grid.log"
+tail -n 3 "$grid"/*/diagnostics.log 2>/dev/null | tail -n 40
+tail -n 25 "$grid/grid.log"
