@@ -4,7 +4,8 @@ Data flow of one iteration (all on device, one ``jax.jit``, train state donated)
   env obs → actor chunk (+ exploration noise) → temporal ensemble → BatchEnv.step (MJX)
   → anchor reward (goal latents vs demo bank) → replay.add + success relabelling      × E
   replay.sample_mixed (demos ∪ online) → critic n-step TD → success-masked actor → soft target × U
-The host loop only logs, evaluates and checkpoints.
+The host loop only logs, evaluates and checkpoints (``RunLog``: one run folder's files);
+``ac3_jax.multiseed`` runs several seeds through one vmapped iteration with the same host loop.
 
 ``ac3_jax`` never imports ``envs``: ``Trainer`` takes a factory ``make_batch_env(num_envs)``
 returning an object with the BatchEnv protocol (``reset(key)``, ``step(state, action)``,
@@ -13,6 +14,7 @@ returning an object with the BatchEnv protocol (``reset(key)``, ``step(state, ac
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -101,7 +103,10 @@ class Trainer:
             cfg.agent.chunk_len, cfg.frame_stack if self.pixels else 0,
         )
         self._iteration = jax.jit(self._iteration_impl, donate_argnums=(0,))
-        self.trace_count = 0  # incremented when the iteration is (re)traced
+        self.trace_count = 0  # incremented when the iteration is (re)traced (vmapped too)
+        self._vmapped = None  # the seeds-vmapped iteration and evaluator (train_seeds), on first use
+        self._vmapped_eval = None
+        self.vmapped_trace_count = 0
 
     # ---- setup ----------------------------------------------------------------------------------
     def init(self, key: jax.Array) -> tuple[TrainState, Constants, dict]:
@@ -296,6 +301,30 @@ class Trainer:
     def evaluate(self, ts: TrainState, const: Constants, key: jax.Array) -> dict:
         return self.evaluator(ts.agent.actor, const.obs_norm, key)
 
+    # ---- several seeds on a leading axis (ac3_jax.multiseed) ---------------------------------
+    def _vmapped_impl(self, ts: TrainState, const: Constants):
+        self.vmapped_trace_count += 1  # runs only while tracing
+        return jax.vmap(self._iteration_impl)(ts, const)
+
+    def vmapped_iteration(self, ts: TrainState, const: Constants):
+        """One iteration of S seeds at once: ``ts`` and ``const`` stacked on a leading seed axis
+        (every leaf [S, ...]); one jit of ``jax.vmap`` of the iteration, the stacked train state
+        donated (do not use ``ts`` after the call). Metrics come back as [S, ...]."""
+        if self._vmapped is None:
+            self._vmapped = jax.jit(self._vmapped_impl, donate_argnums=(0,))
+        return self._vmapped(ts, const)
+
+    @property
+    def vmapped_compile_count(self) -> int:
+        """Executables compiled for the vmapped iteration (0 before its first call)."""
+        return 0 if self._vmapped is None else self._vmapped._cache_size()
+
+    def vmapped_evaluate(self, ts: TrainState, const: Constants, keys: jax.Array) -> dict:
+        """``evaluate`` of S stacked seeds, ``keys`` [S, 2]; metrics [S]."""
+        if self._vmapped_eval is None:
+            self._vmapped_eval = jax.jit(jax.vmap(self.evaluator))
+        return self._vmapped_eval(ts.agent.actor, const.obs_norm, keys)
+
     def record(self, ts: TrainState, const: Constants, key: jax.Array, make_batch_env) -> dict:
         """Evaluation episodes with their per-step env data (for videos); built on first use."""
         if not hasattr(self, "_recorder"):
@@ -320,67 +349,179 @@ def _progress(enabled: bool, total: int):
         return None
 
 
+def next_multiple(step: int, every: int) -> int:
+    """The first multiple of ``every`` after ``step`` (the eval/checkpoint/log schedules)."""
+    return (step // every + 1) * every
+
+
+def progress_step(cfg: TrainConfig, env_steps: int, updates: int) -> int:
+    """The step the schedules and total_env_steps count: transitions, or updates for bc."""
+    return updates if cfg.method == "bc" else env_steps
+
+
+def per_iteration(cfg: TrainConfig) -> int:
+    """How far one iteration moves ``progress_step``."""
+    return cfg.updates_per_iter if cfg.method == "bc" else cfg.transitions_per_iter
+
+
+def bar_postfix(row: dict, last_eval: dict) -> dict:
+    return {
+        "sps": f"{row['time/env_steps_per_s']:.0f}", "ups": f"{row['time/updates_per_s']:.0f}",
+        "succ": f"{last_eval.get('eval/success_rate', float('nan')):.2f}",
+        "Q": f"{row.get('critic/q_mean', float('nan')):.3f}",
+    }
+
+
+class RunLog:
+    """One run folder and the host-side bookkeeping behind it: config.json, the checkpoints,
+    metrics.jsonl / CSV / TensorBoard (train rows over a logging window: mean, max for the *_max
+    keys, train/* episode statistics; eval rows), the evaluation history and summary.json.
+    ``train`` keeps one; ``ac3_jax.multiseed.train_seeds`` one per seed, so that a vmapped
+    seed's folder is laid out as a single run's."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.run_dir = cfg.resolved_run_dir()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.ckpt = Checkpointer(self.run_dir / "checkpoints", cfg.max_checkpoints)
+        self.writer: MetricsWriter | None = None
+        self.acc: dict[str, float] = {}
+        self.n_acc = 0
+        self.eval_hist: list[dict] = []
+        self.last_eval: dict = {}
+
+    def latest_step(self) -> int | None:
+        return self.ckpt.latest_step()
+
+    def refuse_overwrite(self) -> None:
+        """A fresh (non-resume) run never trains into a folder that holds checkpoints."""
+        if self.ckpt.latest_step() is not None:
+            raise ValueError(f"{self.run_dir} already holds checkpoints; pass --resume to continue it or "
+                             "choose another --run-dir")
+
+    def restore(self, target: Any, log: Callable[[str], None]) -> Any:
+        """The latest checkpoint restored into ``target``'s structure, its config checked
+        against this run's; the metrics rows after it are dropped (they are logged again)."""
+        cfg = self.cfg
+        state, meta = self.ckpt.restore(target)
+        saved = meta.get("config", {})
+        for f in ("task", "method", "obs", "num_envs", "seed"):
+            if saved.get(f) != getattr(cfg, f):
+                raise ValueError(f"--resume: checkpoint has {f}={saved.get(f)!r}, config has {getattr(cfg, f)!r}")
+        log(f"resumed from {self.ckpt.directory} at step {self.ckpt.latest_step()}")
+        truncate_after(self.run_dir, int(self.ckpt.latest_step()))
+        return state
+
+    def open(self, info: dict) -> None:
+        """config.json, the metrics writer and the set-up row (fresh runs); on resume the
+        evaluations before the checkpoint come back from the log (for the summary)."""
+        cfg, run_dir = self.cfg, self.run_dir
+        (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+        self.writer = MetricsWriter(run_dir)
+        if info and not cfg.resume:
+            self.writer.write(0, info, "setup")
+        self.eval_hist = ([r for r in read_jsonl(run_dir / "metrics.jsonl", "eval")]
+                          if cfg.resume and (run_dir / "metrics.jsonl").exists() else [])
+        self.last_eval = self.eval_hist[-1] if self.eval_hist else {}
+
+    def add(self, m: dict[str, float]) -> None:
+        """One iteration's metrics (host floats) into the logging window."""
+        acc = self.acc
+        for k, v in m.items():  # window mean, but a window max for the *_max metrics
+            acc[k] = max(acc.get(k, -np.inf), v) if k.endswith("_max") else acc.get(k, 0.0) + v
+        self.n_acc += 1
+
+    def log_train(self, step: int, dt: float, steps_done: int, updates_done: int,
+                  wall_s: float) -> dict:
+        """Writes the window's train row (``dt`` seconds, ``steps_done`` progress steps and
+        ``updates_done`` updates since the last row) and starts a new window; returns the row."""
+        cfg, acc, n_acc = self.cfg, self.acc, self.n_acc
+        row = {k: (v if k.endswith("_max") else v / n_acc) for k, v in acc.items()
+               if not k.startswith("env/")}
+        if "env/episodes" in acc:
+            eps = acc["env/episodes"]
+            row["train/episodes"] = eps
+            row["train/success_rate"] = acc["env/successes"] / eps if eps else float("nan")
+            row["train/episode_length"] = acc["env/length_sum"] / eps if eps else float("nan")
+            row["train/intrinsic_per_step"] = acc["env/intrinsic_sum"] / (n_acc * cfg.transitions_per_iter)
+            pts = acc["env/anchor_points"]
+            row["train/anchor_hit_rate"] = acc["env/anchor_hits"] / pts if pts else float("nan")
+            row["train/anchor_dist"] = acc["env/anchor_dist_sum"] / pts if pts else float("nan")
+        row["time/env_steps_per_s"] = steps_done / dt if cfg.method == "ac3" else 0.0
+        row["time/updates_per_s"] = updates_done / dt
+        row["time/wall_s"] = wall_s
+        self.writer.write(step, row, "train")
+        self.acc, self.n_acc = {}, 0
+        return row
+
+    def log_eval(self, step: int, m: dict[str, float], wall_s: float) -> dict:
+        m["time/wall_s"] = wall_s
+        self.writer.write(step, m, "eval")
+        self.eval_hist.append({"step": step, **m})
+        self.last_eval = m
+        return m
+
+    def save(self, step: int, state: Any, env_steps: int, updates: int) -> None:
+        self.ckpt.save(step, state, to_dict(self.cfg), {"env_steps": env_steps, "updates": updates})
+
+    def close(self) -> None:
+        self.ckpt.close()
+        self.writer.close()
+
+    def finish(self, step: int, updates: int, env_steps: int, wall_s: float, retraces: int,
+               compiles: int, stopped_early: bool, **extra) -> dict:
+        """The run's summary (score: mean eval success of the last three evaluations), also
+        written as summary.json."""
+        cfg = self.cfg
+        last3 = [e["eval/success_rate"] for e in self.eval_hist[-3:]]
+        summary = {
+            "task": cfg.task, "method": cfg.method, "obs": cfg.obs, "seed": cfg.seed,
+            "steps": step, "updates": updates, "env_steps": env_steps,
+            "wall_s": wall_s, "final_success_rate": self.last_eval.get("eval/success_rate"),
+            "success_last3_mean": float(np.mean(last3)) if last3 else None,
+            "device": jax.devices()[0].device_kind, "retraces": retraces,
+            "compiles": compiles, "stopped_early": stopped_early, **extra,
+        }
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+
 def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArrays,
           log: Callable[[str], None] = print,
           write_video: Callable[[Any, Any, Path], None] | None = None) -> dict:
     """Runs (or resumes) one training run; returns a summary dict (also written as summary.json).
 
     ``write_video(trajectory, finished_by, path)``: with ``cfg.video_episodes > 0`` it is called
-    after the final evaluation with the recorded episodes' env data ([T, N, ...])."""
+    after the final evaluation with the recorded episodes' env data ([T, N, ...]).
+    Several seeds of one config in one vmapped program: ``ac3_jax.multiseed.train_seeds``."""
     trainer = Trainer(cfg, make_batch_env, demos)
-    run_dir = cfg.resolved_run_dir()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt = Checkpointer(run_dir / "checkpoints", cfg.max_checkpoints)
+    run = RunLog(cfg)
+    run_dir = run.run_dir
     key = jax.random.PRNGKey(cfg.seed)
     k_init, k_eval = jax.random.split(key)
 
     t0 = time.time()
     ts, const, info = trainer.init(k_init)
-    if cfg.resume and ckpt.latest_step() is not None:
-        (ts, const), meta = ckpt.restore((ts, const))
-        saved = meta.get("config", {})
-        for f in ("task", "method", "obs", "num_envs", "seed"):
-            if saved.get(f) != getattr(cfg, f):
-                raise ValueError(f"--resume: checkpoint has {f}={saved.get(f)!r}, config has {getattr(cfg, f)!r}")
-        log(f"resumed from {ckpt.directory} at step {ckpt.latest_step()}")
-        truncate_after(run_dir, int(ckpt.latest_step()))
-    elif ckpt.latest_step() is not None:
-        raise ValueError(f"{run_dir} already holds checkpoints; pass --resume to continue it or "
-                         "choose another --run-dir")
-    (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
-    writer = MetricsWriter(run_dir)
-    if info and not cfg.resume:
-        writer.write(0, info, "setup")
+    if cfg.resume and run.latest_step() is not None:
+        ts, const = run.restore((ts, const), log)
+    else:
+        run.refuse_overwrite()
+    run.open(info)
 
-    per_iter = cfg.updates_per_iter if cfg.method == "bc" else cfg.transitions_per_iter
-
-    def progress_step(ts) -> int:
-        return int(ts.agent.updates) if cfg.method == "bc" else int(ts.env_steps)
-
-    step = progress_step(ts)
-    next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
-    next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    next_log = (step // cfg.log_every + 1) * cfg.log_every
+    per_iter = per_iteration(cfg)
+    step = progress_step(cfg, int(ts.env_steps), int(ts.agent.updates))
+    next_eval = next_multiple(step, cfg.eval_every)
+    next_ckpt = next_multiple(step, cfg.checkpoint_every)
+    next_log = next_multiple(step, cfg.log_every)
     bar = _progress(cfg.progress, cfg.total_env_steps)
     if bar is not None:
         bar.update(step)
-    acc: dict[str, float] = {}
-    n_acc = 0
     t_log, step_log, upd_log = time.time(), step, int(ts.agent.updates)
-    # On resume the evaluations before the checkpoint come back from the log (for the summary).
-    eval_hist: list[dict] = ([r for r in read_jsonl(run_dir / "metrics.jsonl", "eval")]
-                             if cfg.resume and (run_dir / "metrics.jsonl").exists() else [])
-    last_eval: dict = eval_hist[-1] if eval_hist else {}
 
     def do_eval(ts, step):
-        nonlocal last_eval
         ke = jax.random.fold_in(k_eval, step)
         m = to_python(trainer.evaluate(ts, const, ke))
-        m["time/wall_s"] = time.time() - t0
-        writer.write(step, m, "eval")
-        eval_hist.append({"step": step, **m})
-        last_eval = m
-        return m
+        return run.log_eval(step, m, time.time() - t0)
 
     if step == 0:
         do_eval(ts, 0)
@@ -390,47 +531,24 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         step += per_iter
         stopped_early = cfg.max_wall_s > 0 and time.time() - t0 > cfg.max_wall_s
         final = step >= cfg.total_env_steps or stopped_early
-        m = to_python(jax.device_get(m))
-        for k, v in m.items():  # window mean, but a window max for the *_max metrics
-            acc[k] = max(acc.get(k, -np.inf), v) if k.endswith("_max") else acc.get(k, 0.0) + v
-        n_acc += 1
+        run.add(to_python(jax.device_get(m)))
         if bar is not None:
             bar.update(per_iter)
         if step >= next_log or final:
             now = time.time()
             dt = max(now - t_log, 1e-9)
             upd = int(ts.agent.updates)
-            row = {k: (v if k.endswith("_max") else v / n_acc) for k, v in acc.items()
-                   if not k.startswith("env/")}
-            if "env/episodes" in acc:
-                eps = acc["env/episodes"]
-                row["train/episodes"] = eps
-                row["train/success_rate"] = acc["env/successes"] / eps if eps else float("nan")
-                row["train/episode_length"] = acc["env/length_sum"] / eps if eps else float("nan")
-                row["train/intrinsic_per_step"] = acc["env/intrinsic_sum"] / (n_acc * cfg.transitions_per_iter)
-                pts = acc["env/anchor_points"]
-                row["train/anchor_hit_rate"] = acc["env/anchor_hits"] / pts if pts else float("nan")
-                row["train/anchor_dist"] = acc["env/anchor_dist_sum"] / pts if pts else float("nan")
-            row["time/env_steps_per_s"] = (step - step_log) / dt if cfg.method == "ac3" else 0.0
-            row["time/updates_per_s"] = (upd - upd_log) / dt
-            row["time/wall_s"] = now - t0
-            writer.write(step, row, "train")
+            row = run.log_train(step, dt, step - step_log, upd - upd_log, now - t0)
             if bar is not None:
-                bar.set_postfix({
-                    "sps": f"{row['time/env_steps_per_s']:.0f}", "ups": f"{row['time/updates_per_s']:.0f}",
-                    "succ": f"{last_eval.get('eval/success_rate', float('nan')):.2f}",
-                    "Q": f"{row.get('critic/q_mean', float('nan')):.3f}",
-                })
-            acc, n_acc = {}, 0
+                bar.set_postfix(bar_postfix(row, run.last_eval))
             t_log, step_log, upd_log = now, step, upd
-            next_log = (step // cfg.log_every + 1) * cfg.log_every
+            next_log = next_multiple(step, cfg.log_every)
         if step >= next_eval or final:
             do_eval(ts, step)
-            next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
+            next_eval = next_multiple(step, cfg.eval_every)
         if step >= next_ckpt or final:
-            ckpt.save(step, (ts, const), to_dict(cfg), {"env_steps": int(ts.env_steps),
-                                                         "updates": int(ts.agent.updates)})
-            next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+            run.save(step, (ts, const), int(ts.env_steps), int(ts.agent.updates))
+            next_ckpt = next_multiple(step, cfg.checkpoint_every)
     if bar is not None:
         bar.close()
     if stopped_early:
@@ -441,19 +559,9 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         video_dir.mkdir(exist_ok=True)
         write_video(rec["trajectory"], rec["finished_by"], video_dir / f"eval_step{step}.gif")
         log(f"wrote {video_dir}/eval_step{step}.gif")
-    ckpt.close()
-    writer.close()
-    last3 = [e["eval/success_rate"] for e in eval_hist[-3:]]
-    summary = {
-        "task": cfg.task, "method": cfg.method, "obs": cfg.obs, "seed": cfg.seed,
-        "steps": step, "updates": int(ts.agent.updates), "env_steps": int(ts.env_steps),
-        "wall_s": time.time() - t0, "final_success_rate": last_eval.get("eval/success_rate"),
-        "success_last3_mean": float(np.mean(last3)) if last3 else None,
-        "device": jax.devices()[0].device_kind, "retraces": trainer.trace_count,
-        "compiles": trainer.compile_count, "stopped_early": stopped_early,
-    }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    run.close()
+    return run.finish(step, int(ts.agent.updates), int(ts.env_steps), time.time() - t0,
+                      trainer.trace_count, trainer.compile_count, stopped_early)
 
 
 # ---- CLI -------------------------------------------------------------------------------------
@@ -486,8 +594,36 @@ def build_config(argv: list[str] | None = None) -> TrainConfig:
     return tyro.cli(TrainConfig, default=base, args=argv)
 
 
-def main(argv: list[str] | None = None) -> dict:
-    cfg = build_config(argv)
+def pop_seeds(argv: list[str]) -> tuple[list[str], list[int] | None]:
+    """Takes ``--seeds 0 1 2`` (or ``--seeds=0,1,2``) out of ``argv`` (it is no TrainConfig
+    field, so tyro never sees it). Returns (the other arguments, the seeds or None)."""
+    out, seeds, i = [], None, 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--seeds" or a.startswith("--seeds="):
+            if seeds is not None:
+                raise ValueError("--seeds given twice")
+            vals = [v for v in a.split("=", 1)[1].split(",") if v] if "=" in a else []
+            i += 1
+            while "=" not in a and i < len(argv) and argv[i].lstrip("-").isdigit():
+                vals.append(argv[i])
+                i += 1
+            try:
+                seeds = [int(v) for v in vals]
+            except ValueError:
+                raise ValueError(f"--seeds {vals}: expected integers, e.g. --seeds 0 1 2") from None
+            if not seeds:
+                raise ValueError("--seeds needs at least one integer, e.g. --seeds 0 1 2")
+            if len(set(seeds)) != len(seeds):
+                raise ValueError(f"--seeds {seeds} repeats a seed")
+            continue
+        out.append(a)
+        i += 1
+    return out, seeds
+
+
+def build_task(cfg: TrainConfig) -> tuple[Any, Callable[[int], Any], DemoArrays]:
+    """The CLI's environment and demos for ``cfg``: (env, make_batch_env, demo arrays)."""
     from envs.core import BatchEnv
     from envs.registry import TASKS, make
     from envs import demo_store
@@ -500,9 +636,37 @@ def main(argv: list[str] | None = None) -> dict:
     demos = demo_store.load_or_generate(cfg.task, cfg.num_demos, cfg.demo_path or None, seed=0,
                                         env_options=env_opts)
     arrays = DemoArrays(**demo_store.to_padded_arrays(demos))
+    return env, (lambda n: BatchEnv(env, n)), arrays
+
+
+def main(argv: list[str] | None = None) -> dict | list[dict]:
+    """``--seeds 0 1 2`` (not a config field): the seeds trained in one process, vmapped
+    (``ac3_jax.multiseed.train_seeds``), each into the folder ``--seed`` would use (a
+    ``--run-dir`` must then hold ``{seed}``); returns one summary per seed. One seed given
+    this way is an ordinary run with that ``--seed``."""
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    argv, seeds = pop_seeds(argv)
+    if seeds is not None and any(a == "--seed" or a.startswith("--seed=") for a in argv):
+        raise ValueError("give either --seed or --seeds, not both")
+    if seeds is not None and any(a in ("-h", "--help") for a in argv):
+        print("--seeds S [S ...]: train these seeds in one process, vmapped (see ac3_jax/multiseed.py)")
+    cfg = build_config(argv)
+    if seeds is not None and len(seeds) == 1:
+        cfg = dataclasses.replace(cfg, seed=seeds[0],
+                                  run_dir=cfg.run_dir.replace("{seed}", str(seeds[0])))
+    env, make_batch_env, arrays = build_task(cfg)
     print(f"task={cfg.task} method={cfg.method} obs={cfg.obs} preset={cfg.preset} "
-          f"device={jax.devices()[0].device_kind} demos={len(arrays.lengths)}")
-    summary = train(cfg, lambda n: BatchEnv(env, n), arrays,
+          f"device={jax.devices()[0].device_kind} demos={len(arrays.lengths)}"
+          + (f" seeds={seeds} (vmapped)" if seeds is not None and len(seeds) > 1 else ""))
+    if seeds is not None and len(seeds) > 1:
+        from ac3_jax.multiseed import train_seeds
+
+        summaries = train_seeds(cfg, seeds, make_batch_env, arrays)
+        print(json.dumps(summaries, indent=2))
+        return summaries
+    summary = train(cfg, make_batch_env, arrays,
                     write_video=lambda traj, fin, path: write_eval_gif(env, traj, fin, path, cfg.video_size))
     print(json.dumps(summary, indent=2))
     return summary

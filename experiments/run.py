@@ -9,8 +9,11 @@
 Each run is one call of the trainer's CLI, ``ac3_jax.train.main([...])``, made one after the
 other in this process, into ``<out-root>/<name>/<task>-<label>-s<seed>/`` (out-root defaults to
 ``experiments/results``; the label is the method, or the ablation variant's label such as
-``ac3-n1C16``). Running several seeds vmapped inside one process (one jitted iteration for all
-seeds) is NOT supported yet: seeds run sequentially, each with its own compile (see the
+``ac3-n1C16``). ``--vmap-seeds``: the seeds of one (task, label) — runs identical but for the
+seed — train as one vmapped program (``ac3_jax.multiseed.train_seeds``, the trainer's
+``--seeds``: one jitted iteration for all seeds, one compile), into the same run folders, with
+the same markers, logs and summary as separate runs; under ``--jobs`` such a group is one
+worker. Without it, seeds run one after the other, each with its own compile (see the
 compilation cache below).
 
 Re-running the same command skips every run whose ``summary.json`` exists (``--force`` deletes
@@ -176,9 +179,13 @@ def override_args(overrides: dict[str, Any]) -> list[str]:
     return args
 
 
-def trainer_argv(preset: str, task: str, method: str, seed: int, overrides: dict[str, Any],
-                 run_dir: Path | str | None = None, resume: bool = False) -> list[str]:
-    argv = ["--preset", preset, "--task", task, "--method", method, "--seed", str(seed)]
+def trainer_argv(preset: str, task: str, method: str, seed: int | None, overrides: dict[str, Any],
+                 run_dir: Path | str | None = None, resume: bool = False,
+                 seeds: list[int] | None = None) -> list[str]:
+    """The trainer's CLI flags for one run; with ``seeds``, for those seeds vmapped (``--seeds``;
+    ``run_dir`` then holds ``{seed}``)."""
+    argv = ["--preset", preset, "--task", task, "--method", method]
+    argv += ["--seeds", *map(str, seeds)] if seeds is not None else ["--seed", str(seed)]
     argv += override_args({k: v for k, v in overrides.items() if k != "method"})
     if run_dir is not None:
         argv += ["--run-dir", str(run_dir)]
@@ -283,6 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1,
                    help="runs trained at the same time, each in its own process sharing the "
                         "accelerator (GPU memory split evenly; output in <grid>/<run>.log)")
+    p.add_argument("--vmap-seeds", action="store_true",
+                   help="train the seeds of each (task, method/variant) as one vmapped program in "
+                        "one process (the trainer's --seeds): one compile, and on one GPU, where "
+                        "an update is latency-bound, far less time than the seeds one by one")
     p.add_argument("--only", nargs="+", help=argparse.SUPPRESS)  # one worker's runs (--jobs)
     return p
 
@@ -416,10 +427,16 @@ def check_existing(specs: list[RunSpec], grid_dir: Path) -> None:
                                  "train it again")
 
 
-def run_one(sp: RunSpec, run_dir: Path, force: bool = False, log=print) -> str:
-    """Train (or skip, or resume) one run. Returns 'skipped', 'trained' or 'resumed'."""
-    from ac3_jax import train as train_mod
+def _latest_checkpoint(run_dir: Path) -> int | None:
+    ck = Path(run_dir) / "checkpoints"
+    steps = [int(p.name) for p in ck.iterdir() if p.is_dir() and p.name.isdigit()] if ck.is_dir() else []
+    return max(steps) if steps else None
 
+
+def _prepare(sp: RunSpec, run_dir: Path, force: bool, log) -> tuple[bool, dict] | None:
+    """Ready ``run_dir`` for an attempt: None if the run is finished (skip it), else (resume,
+    marker): resume when it holds checkpoints; a folder started but never checkpointed is
+    cleared. A finished or checkpointed folder made with other settings is an error."""
     run_dir = Path(run_dir)
     marker = read_marker(run_dir) if run_dir.exists() else None
     if force and run_dir.exists():
@@ -431,7 +448,7 @@ def run_one(sp: RunSpec, run_dir: Path, force: bool = False, log=print) -> str:
             raise ValueError(f"{run_dir} is finished but {why}. Use another --name, or --force "
                              "to retrain it")
         log(f"[skip] {sp.folder}: summary.json exists (--force retrains)")
-        return "skipped"
+        return None
     resume = _has_checkpoints(run_dir)
     if resume:
         why = _mismatch(marker, sp)
@@ -444,22 +461,93 @@ def run_one(sp: RunSpec, run_dir: Path, force: bool = False, log=print) -> str:
     run_dir.mkdir(parents=True, exist_ok=True)
     marker = marker or {**sp.ident(), "attempts": []}
     marker["index"], marker["set"] = sp.index, sp.common
-    argv = trainer_argv(sp.preset, sp.task, sp.method, sp.seed, sp.overrides, run_dir, resume)
-    marker["attempts"].append({
-        "started": _now(), "resume": resume, "argv": argv,
-        "metrics_start_line": _count_lines(run_dir / "metrics.jsonl"),
-    })
-    _write_marker(run_dir, marker)
-    log(f"[{'resume' if resume else 'train'}] {sp.folder}: python -m ac3_jax.train {shlex.join(argv)}")
+    return resume, marker
+
+
+def _attempt(items: list[tuple[RunSpec, Path, dict]], argv: list[str], resume: bool, log) -> None:
+    """One call of the trainer's CLI for these runs (several: vmapped seeds), recorded as an
+    attempt in each run's marker (with its error, if it fails)."""
+    from ac3_jax import train as train_mod
+
+    for sp, run_dir, marker in items:
+        attempt = {"started": _now(), "resume": resume, "argv": argv,
+                   "metrics_start_line": _count_lines(run_dir / "metrics.jsonl")}
+        if len(items) > 1:
+            attempt["vmapped_with"] = [other.folder for other, _, _ in items]
+        marker["attempts"].append(attempt)
+        _write_marker(run_dir, marker)
+    what = ", ".join(sp.folder for sp, _, _ in items) + (" (vmapped)" if len(items) > 1 else "")
+    log(f"[{'resume' if resume else 'train'}] {what}: python -m ac3_jax.train {shlex.join(argv)}")
     try:
         train_mod.main(argv)
     except BaseException as e:
-        marker["attempts"][-1]["error"] = f"{type(e).__name__}: {e}"[:2000]
-        _write_marker(run_dir, marker)
+        for _, run_dir, marker in items:
+            marker["attempts"][-1]["error"] = f"{type(e).__name__}: {e}"[:2000]
+            _write_marker(run_dir, marker)
         raise
-    marker["attempts"][-1]["finished"] = _now()
-    _write_marker(run_dir, marker)
+    for _, run_dir, marker in items:
+        marker["attempts"][-1]["finished"] = _now()
+        _write_marker(run_dir, marker)
+
+
+def run_one(sp: RunSpec, run_dir: Path, force: bool = False, log=print) -> str:
+    """Train (or skip, or resume) one run. Returns 'skipped', 'trained' or 'resumed'."""
+    run_dir = Path(run_dir)
+    prep = _prepare(sp, run_dir, force, log)
+    if prep is None:
+        return "skipped"
+    resume, marker = prep
+    argv = trainer_argv(sp.preset, sp.task, sp.method, sp.seed, sp.overrides, run_dir, resume)
+    _attempt([(sp, run_dir, marker)], argv, resume, log)
     return "resumed" if resume else "trained"
+
+
+def group_specs(specs: list[RunSpec]) -> list[list[RunSpec]]:
+    """Runs identical but for the seed (task, label, method, preset, overrides, ablation), in
+    the order of their first run: the groups ``--vmap-seeds`` trains as one program each."""
+    groups: dict[str, list[RunSpec]] = {}
+    for sp in specs:
+        key = json.dumps({k: v for k, v in sp.ident().items() if k != "seed"}, sort_keys=True)
+        groups.setdefault(key, []).append(sp)
+    return list(groups.values())
+
+
+def run_group(specs: list[RunSpec], grid_dir: Path, force: bool = False, log=print,
+              status: dict[str, str] | None = None) -> dict[str, str]:
+    """Train the seeds ``specs`` (one group of ``group_specs``) as one vmapped program: finished
+    runs are skipped; the others train together when they start from the same checkpoint step
+    (or none; a group split by interrupted checkpoints trains as one program per step).
+    Fills and returns ``status`` {run folder: 'skipped' | 'trained' | 'resumed'}."""
+    status = {} if status is None else status
+    grid_dir = Path(grid_dir)
+    if len(specs) == 1:
+        status[specs[0].folder] = run_one(specs[0], grid_dir / specs[0].folder, force, log)
+        return status
+    by_step: dict[int | None, list[tuple[RunSpec, Path, dict]]] = {}
+    for sp in specs:
+        run_dir = grid_dir / sp.folder
+        prep = _prepare(sp, run_dir, force, log)
+        if prep is None:
+            status[sp.folder] = "skipped"
+            continue
+        resume, marker = prep
+        by_step.setdefault(_latest_checkpoint(run_dir) if resume else None, []).append(
+            (sp, run_dir, marker))
+    for step, items in by_step.items():
+        resume = step is not None
+        sp0, run_dir0, _ = items[0]
+        if len(items) == 1:
+            argv = trainer_argv(sp0.preset, sp0.task, sp0.method, sp0.seed, sp0.overrides,
+                                run_dir0, resume)
+        else:
+            template = str(grid_dir / f"{sp0.task}-{sp0.label}-s") + "{seed}"
+            assert all(template.replace("{seed}", str(sp.seed)) == str(d) for sp, d, _ in items)
+            argv = trainer_argv(sp0.preset, sp0.task, sp0.method, None, sp0.overrides, template,
+                                resume, seeds=[sp.seed for sp, _, _ in items])
+        _attempt(items, argv, resume, log)
+        for sp, _, _ in items:
+            status[sp.folder] = "resumed" if resume else "trained"
+    return status
 
 
 @contextlib.contextmanager
@@ -692,33 +780,57 @@ def _strip_jobs(argv: list[str]) -> list[str]:
 
 
 def run_parallel(specs: list[RunSpec], argv: list[str], grid_dir: Path, jobs: int,
-                 log=print) -> dict[str, str]:
+                 log=print, vmap_seeds: bool = False) -> dict[str, str]:
     """Train ``specs`` in up to ``jobs`` worker processes at once (``python -m experiments.run
     <same args> --only <run>``); each worker gets 1/jobs of the GPU memory (XLA's preallocation
     fraction; an XLA_PYTHON_CLIENT_MEM_FRACTION already set in the environment is kept, e.g. when
-    several grids share one GPU). Returns {run folder: 'done' | 'failed'}."""
+    several grids share one GPU). ``vmap_seeds``: one worker per group of ``group_specs`` (its
+    output copied into each of its runs' logs). Returns {run folder: 'done' | 'failed'}."""
     import subprocess
+    import threading
     import time as _time
+
+    def tee(src, files):
+        for line in iter(src.readline, b""):
+            for f in files:
+                f.write(line)
+                f.flush()
+        src.close()
 
     base = [sys.executable, "-m", "experiments.run", *_strip_jobs(argv)]
     env = dict(os.environ)
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.9 / jobs, 0.75):.3f}")
-    pending, running, status = list(specs), {}, {}
+    pending = group_specs(specs) if vmap_seeds else [[sp] for sp in specs]
+    running, status = {}, {}
     while pending or running:
         while pending and len(running) < jobs:
-            sp = pending.pop(0)
-            logf = open(grid_dir / f"{sp.folder}.log", "a")
-            proc = subprocess.Popen(base + ["--only", sp.folder], cwd=ROOT, env=env,
-                                    stdout=logf, stderr=subprocess.STDOUT)
-            running[sp.folder] = (proc, logf)
-            log(f"[start] {sp.folder} (pid {proc.pid}, log {grid_dir / (sp.folder + '.log')})")
-        for folder, (proc, logf) in list(running.items()):
+            group = pending.pop(0)
+            folders = [sp.folder for sp in group]
+            logs = [open(grid_dir / f"{f}.log", "ab") for f in folders]
+            if len(group) == 1:
+                proc = subprocess.Popen(base + ["--only", *folders], cwd=ROOT, env=env,
+                                        stdout=logs[0], stderr=subprocess.STDOUT)
+                thread = None
+            else:
+                proc = subprocess.Popen(base + ["--only", *folders], cwd=ROOT, env=env,
+                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                thread = threading.Thread(target=tee, args=(proc.stdout, logs), daemon=True)
+                thread.start()
+            name = " + ".join(folders)
+            running[name] = (proc, logs, thread, folders)
+            log(f"[start] {name} (pid {proc.pid}, log{'s' if len(folders) > 1 else ''} "
+                f"{', '.join(str(grid_dir / (f + '.log')) for f in folders)})")
+        for name, (proc, logs, thread, folders) in list(running.items()):
             rc = proc.poll()
             if rc is not None:
-                logf.close()
-                del running[folder]
-                status[folder] = "done" if rc == 0 else "failed"
-                log(f"[{status[folder]}] {folder} (exit {rc})")
+                if thread is not None:
+                    thread.join()
+                for f in logs:
+                    f.close()
+                del running[name]
+                for f in folders:
+                    status[f] = "done" if rc == 0 else "failed"
+                log(f"[{'done' if rc == 0 else 'failed'}] {name} (exit {rc})")
         _time.sleep(1.0)
     return status
 
@@ -741,9 +853,12 @@ def main(argv: list[str] | None = None) -> dict:
     failures = []
     if args.jobs < 1:
         raise ValueError(f"--jobs={args.jobs} must be >= 1")
+    groups = group_specs(specs) if args.vmap_seeds else [[sp] for sp in specs]
+    vmapped = (f" as {len(groups)} vmapped program{'s' if len(groups) != 1 else ''}"
+               if args.vmap_seeds else "")
     if args.jobs > 1 and not args.summary_only:
-        print(f"grid {grid_dir}: {len(specs)} runs, {args.jobs} at a time")
-        status = run_parallel(specs, argv, grid_dir, args.jobs)
+        print(f"grid {grid_dir}: {len(specs)} runs{vmapped}, {args.jobs} at a time")
+        status = run_parallel(specs, argv, grid_dir, args.jobs, vmap_seeds=args.vmap_seeds)
         failures = [(f, RuntimeError("worker failed")) for f, st in status.items() if st == "failed"]
     elif not args.summary_only:
         import jax
@@ -751,19 +866,31 @@ def main(argv: list[str] | None = None) -> dict:
         if jax.default_backend() == "cpu" and any(s.preset == "paper" for s in specs):
             print("note: the 'paper' preset on CPU takes hours per run; --preset cpu is sized "
                   "for a 2-core CPU")
-        print(f"grid {grid_dir}: {len(specs)} runs")
+        print(f"grid {grid_dir}: {len(specs)} runs{vmapped}")
         with compile_cache(cache):
-            for i, sp in enumerate(specs):
-                print(f"--- run {i + 1}/{len(specs)}")
+            done = 0
+            for group in groups:
+                if len(group) == 1:
+                    print(f"--- run {done + 1}/{len(specs)}")
+                else:
+                    print(f"--- runs {done + 1}-{done + len(group)}/{len(specs)}: seeds "
+                          f"{[sp.seed for sp in group]} vmapped")
+                done += len(group)
                 try:
-                    status[sp.folder] = run_one(sp, grid_dir / sp.folder, args.force)
+                    if len(group) == 1:
+                        sp = group[0]
+                        status[sp.folder] = run_one(sp, grid_dir / sp.folder, args.force)
+                    else:
+                        run_group(group, grid_dir, args.force, status=status)
                 except Exception as e:  # noqa: BLE001
-                    status[sp.folder] = "failed"
-                    failures.append((sp.folder, e))
+                    failed = [sp.folder for sp in group if sp.folder not in status]
+                    for f in failed:
+                        status[f] = "failed"
+                        failures.append((f, e))
                     if not args.keep_going:
                         summarize(grid_dir, _fmt_cmd(argv), rel_root, {"compile_cache": cache})
                         raise
-                    print(f"[failed] {sp.folder}: {type(e).__name__}: {e}")
+                    print(f"[failed] {', '.join(failed)}: {type(e).__name__}: {e}")
     summary = summarize(grid_dir, _fmt_cmd(argv), rel_root, {"compile_cache": cache})
     for e in summary["entries"]:
         s, sd = e["success_mean"], e["success_std"]

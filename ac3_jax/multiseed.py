@@ -1,0 +1,208 @@
+"""Several seeds of one config trained in one process: their train states stacked on a leading
+seed axis and run through one jitted ``jax.vmap`` of the trainer's iteration and evaluator.
+
+On a GPU one update at batch 256 is about half pass latency (experiments/NOTES.md), so S seeds
+in one vmapped program should cost far less than S processes (not measured yet). The memory
+is S train states (the replay buffers above all), plus, while they are stacked at the start,
+S more copies of the largest leaf.
+
+Seed s here is the same run as ``train(dataclasses.replace(cfg, seed=s))``: the same key
+derivation (``PRNGKey(s)`` split into init and eval keys), the same ``Trainer.init``, the same
+iteration (vmap may reorder float reductions, so losses agree to float rounding, not bit for
+bit), the same schedules. Each seed writes its own run folder, laid out as a single run's
+(config.json with its seed, metrics.jsonl/CSV/TensorBoard with the same rows, checkpoints of its
+own slice of the state, summary.json with ``"vmapped_seeds": S`` added), so the diagnostics,
+``experiments.run``'s readers and ``train(resume=True)`` of one seed work on it. Shared by all
+seeds: the wall clock (time/*, wall_s, max_wall_s), the progress bar. No videos.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ac3_jax.config import TrainConfig
+from ac3_jax.metrics import to_python
+from ac3_jax.train import (DemoArrays, RunLog, Trainer, _progress, bar_postfix, next_multiple,
+                           per_iteration, progress_step)
+
+
+def seed_configs(cfg: TrainConfig, seeds: list[int],
+                 run_dirs: list[Path] | None = None) -> list[TrainConfig]:
+    """One config per seed: ``cfg`` with that seed, and its run folder: ``run_dirs[i]``, else
+    ``cfg.run_dir`` with ``{seed}`` replaced, else the folder a single run of that seed uses
+    (``resolved_run_dir``: runs/<task>-<method>-s<seed>; run_dir stays empty in its config)."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("train_seeds: no seeds given")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"train_seeds: seeds {seeds} repeat a seed")
+    if run_dirs is not None and len(run_dirs) != len(seeds):
+        raise ValueError(f"train_seeds: {len(run_dirs)} run_dirs for {len(seeds)} seeds")
+    out = []
+    for i, s in enumerate(seeds):
+        if run_dirs is not None:
+            run_dir = str(run_dirs[i])
+        elif "{seed}" in cfg.run_dir:
+            run_dir = cfg.run_dir.replace("{seed}", str(s))
+        elif cfg.run_dir and len(seeds) > 1:
+            raise ValueError(f"run_dir={cfg.run_dir!r} is one folder for seeds {seeds}; put "
+                             "{seed} in it (e.g. runs/x-s{seed}) or pass run_dirs")
+        else:
+            run_dir = cfg.run_dir
+        out.append(dataclasses.replace(cfg, seed=s, run_dir=run_dir))
+    dirs = [c.resolved_run_dir().resolve() for c in out]
+    if len(set(dirs)) != len(dirs):
+        raise ValueError(f"train_seeds: seeds {seeds} would share run folders {[str(d) for d in dirs]}")
+    return out
+
+
+def stack(trees: list[Any]) -> Any:
+    """S pytrees of one structure → one pytree, each leaf stacked on a new leading axis (as
+    ``jax.tree.map(lambda *x: jnp.stack(x), *trees)``, but from the flat leaf lists: the
+    treedefs of MJX states hold static NumPy fields and need not compare equal). ``trees`` is
+    emptied and every seed's leaf dropped once stacked, so that the peak memory stays near the
+    S states plus S copies of one leaf (given the caller keeps no other references)."""
+    treedef = jax.tree.structure(trees[0])
+    flat = [jax.tree.leaves(t) for t in trees]
+    trees.clear()
+    if len({len(f) for f in flat}) != 1:
+        raise ValueError(f"stack: the trees have {sorted({len(f) for f in flat})} leaves")
+    out = []
+    for j in range(len(flat[0])):
+        out.append(jnp.stack([f[j] for f in flat]))
+        for f in flat:
+            f[j] = None
+    return jax.tree.unflatten(treedef, out)
+
+
+def unstack(tree: Any, i: int) -> Any:
+    """Seed ``i``'s slice of a stacked pytree (the structure a single run saves)."""
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _resume_decision(cfgs: list[TrainConfig], runs: list[RunLog]) -> bool:
+    """Whether to restore every seed from its checkpoint (all at one step; else ValueError).
+    Without resume a folder with checkpoints is refused, as ``train`` refuses it."""
+    latest = [r.latest_step() for r in runs]
+    if not cfgs[0].resume:
+        for r in runs:
+            r.refuse_overwrite()
+        return False
+    if all(s is None for s in latest):
+        return False
+    if any(s is None for s in latest) or len(set(latest)) != 1:
+        found = ", ".join(f"{r.run_dir} (seed {c.seed}): "
+                          f"{'no checkpoint' if s is None else f'step {s}'}"
+                          for c, r, s in zip(cfgs, runs, latest))
+        raise ValueError("--resume of vmapped seeds needs every seed's folder at the same latest "
+                         f"checkpoint step, found {found}. Resume them as single runs (--seed) "
+                         "or group the seeds by step")
+    return True
+
+
+def train_seeds(cfg: TrainConfig, seeds: list[int], make_batch_env: Callable[[int], Any],
+                demos: DemoArrays, log: Callable[[str], None] = print,
+                run_dirs: list[Path] | None = None) -> list[dict]:
+    """Trains (or resumes, with ``cfg.resume``) the runs of ``cfg`` with these seeds as one
+    vmapped program; returns their summaries in the order of ``seeds`` (each also written as
+    that seed's summary.json). ``run_dirs``: the seeds' folders (default: see seed_configs)."""
+    cfgs = seed_configs(cfg, seeds, run_dirs)
+    S = len(cfgs)
+    trainer = Trainer(cfg, make_batch_env, demos)
+    runs = [RunLog(c) for c in cfgs]
+    resume = _resume_decision(cfgs, runs)  # before the (slow) inits
+    if cfg.video_episodes > 0:
+        log(f"video_episodes={cfg.video_episodes}: no videos with vmapped seeds (train one seed "
+            "with --seed for them)")
+    keys = [jax.random.split(jax.random.PRNGKey(c.seed)) for c in cfgs]  # (k_init, k_eval), as train()
+    k_evals = [k[1] for k in keys]
+
+    t0 = time.time()
+    states = []
+    for run, (k_init, _) in zip(runs, keys):
+        state_i = trainer.init(k_init)
+        info = state_i[2]
+        state_i = state_i[:2]
+        if resume:
+            state_i = run.restore(state_i, log)
+        run.open(info)
+        states.append(state_i)
+        del state_i
+    ts, const = stack(states)  # every leaf [S, ...]; ts is donated to each iteration
+
+    per_iter = per_iteration(cfg)
+    env_h, upd_h = (np.asarray(x) for x in jax.device_get((ts.env_steps, ts.agent.updates)))
+    starts = {progress_step(cfg, int(e), int(u)) for e, u in zip(env_h, upd_h)}
+    if len(starts) != 1:
+        raise ValueError(f"train_seeds: the seeds start from different steps {sorted(starts)}")
+    step = starts.pop()
+    next_eval = next_multiple(step, cfg.eval_every)
+    next_ckpt = next_multiple(step, cfg.checkpoint_every)
+    next_log = next_multiple(step, cfg.log_every)
+    bar = _progress(cfg.progress, cfg.total_env_steps)
+    if bar is not None:
+        bar.update(step)
+    t_log, step_log, upd_log = time.time(), step, [int(u) for u in upd_h]
+
+    def per_seed(m: dict) -> list[dict[str, float]]:
+        m = jax.device_get(m)
+        return [to_python({k: v[i] for k, v in m.items()}) for i in range(S)]
+
+    def do_eval(ts, step):
+        ke = jnp.stack([jax.random.fold_in(k, step) for k in k_evals])
+        for run, m in zip(runs, per_seed(trainer.vmapped_evaluate(ts, const, ke))):
+            run.log_eval(step, m, time.time() - t0)
+
+    if step == 0:
+        do_eval(ts, 0)
+    stopped_early = False
+    while step < cfg.total_env_steps and not stopped_early:
+        ts, m = trainer.vmapped_iteration(ts, const)  # the old ts is donated: never reuse it
+        step += per_iter
+        stopped_early = cfg.max_wall_s > 0 and time.time() - t0 > cfg.max_wall_s
+        final = step >= cfg.total_env_steps or stopped_early
+        for run, mi in zip(runs, per_seed(m)):
+            run.add(mi)
+        if bar is not None:
+            bar.update(per_iter)
+        if step >= next_log or final:
+            now = time.time()
+            dt = max(now - t_log, 1e-9)
+            upd = [int(u) for u in jax.device_get(ts.agent.updates)]
+            rows = [run.log_train(step, dt, step - step_log, u - u0, now - t0)
+                    for run, u, u0 in zip(runs, upd, upd_log)]
+            if bar is not None:
+                post = bar_postfix(rows[0], runs[0].last_eval)
+                succ = [r.last_eval.get("eval/success_rate") for r in runs]
+                succ = [s for s in succ if s is not None]
+                post["succ"] = f"{np.mean(succ):.2f}" if succ else "nan"  # mean over seeds
+                post["seeds"] = S
+                bar.set_postfix(post)
+            t_log, step_log, upd_log = now, step, upd
+            next_log = next_multiple(step, cfg.log_every)
+        if step >= next_eval or final:
+            do_eval(ts, step)
+            next_eval = next_multiple(step, cfg.eval_every)
+        if step >= next_ckpt or final:
+            env_h, upd_h = jax.device_get((ts.env_steps, ts.agent.updates))
+            for i, run in enumerate(runs):
+                run.save(step, unstack((ts, const), i), int(env_h[i]), int(upd_h[i]))
+            next_ckpt = next_multiple(step, cfg.checkpoint_every)
+    if bar is not None:
+        bar.close()
+    if stopped_early:
+        log(f"stopped at step {step} of {cfg.total_env_steps}: max_wall_s={cfg.max_wall_s} reached")
+    env_h, upd_h = jax.device_get((ts.env_steps, ts.agent.updates))
+    for run in runs:
+        run.close()
+    return [run.finish(step, int(upd_h[i]), int(env_h[i]), time.time() - t0,
+                       trainer.vmapped_trace_count, trainer.vmapped_compile_count, stopped_early,
+                       vmapped_seeds=S)
+            for i, run in enumerate(runs)]
