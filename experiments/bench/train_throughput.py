@@ -38,7 +38,9 @@ def build(task: str, preset: str, overrides: dict, env_options: dict):
     return cfg, env, arrays, (lambda n: BatchEnv(env, n))
 
 
-def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int) -> dict:
+def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seeds: int = 1) -> dict:
+    """``seeds`` > 1: that many copies of the state stacked and the scan vmapped over them, as
+    ``--vmap-seeds`` trains (updates_per_s is then per seed)."""
     def run(ts, const):
         tables = trainer._tables(ts.online, const)
 
@@ -48,7 +50,13 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int) -> d
 
         return jax.lax.scan(body, ts, None, length=n_updates)
 
-    f = jax.jit(run, donate_argnums=(0,))
+    if seeds > 1:
+        from ac3_jax.multiseed import stack
+
+        ts, const = stack([(ts, const) for _ in range(seeds)])
+        f = jax.jit(jax.vmap(run), donate_argnums=(0,))
+    else:
+        f = jax.jit(run, donate_argnums=(0,))
     t0 = time.perf_counter()
     ts, l = f(ts, const)
     jax.block_until_ready(l)
@@ -79,6 +87,8 @@ def main():
                          "timed at every batch size")
     ap.add_argument("--variant-batch-sizes", type=int, nargs="*", default=None,
                     help="batch sizes for all variants but the first (default: --batch-sizes)")
+    ap.add_argument("--vmap-seeds", type=int, nargs="+", default=[1],
+                    help="also time S seeds vmapped in one program (updates/s per seed) for each S")
     ap.add_argument("--updates", type=int, default=200, help="updates per timed jitted call")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=4, help="timed full iterations")
@@ -120,14 +130,15 @@ def main():
             # The online buffer is empty here (no MJX compile needed): samples come from the
             # demos, but the draw tables and gathers over the full-size online buffer are still
             # computed.
-            r = time_updates(tr, ts, const, args.updates, args.repeats)
-            r.pop("ts")
-            row = {"batch_size": bs, "dtype": dtype, "update_order": "fused" if fused else "sequential",
-                   "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
-                   "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs}
-            print(json.dumps(row), flush=True)
-            results["update_only"].append(row)
-            dump(results, args.out)
+            for S in args.vmap_seeds:
+                r = time_updates(tr, ts, const, args.updates, args.repeats, S)
+                ts = jax.tree.map(lambda x: x[0], r.pop("ts")) if S > 1 else r.pop("ts")
+                row = {"batch_size": bs, "dtype": dtype, "update_order": "fused" if fused else "sequential",
+                       "vmapped_seeds": S, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
+                       "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs * S}
+                print(json.dumps(row), flush=True)
+                results["update_only"].append(row)
+                dump(results, args.out)
 
     if args.no_iteration:
         return
