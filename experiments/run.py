@@ -289,11 +289,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-compile-cache", action="store_true")
     p.add_argument("--jobs", type=int, default=1,
                    help="runs trained at the same time, each in its own process sharing the "
-                        "accelerator (GPU memory split evenly; output in <grid>/<run>.log)")
+                        "accelerator (GPU memory split evenly; output in <grid>/<run>.log). On one "
+                        "GPU the processes time-slice it (measured: no more throughput than one "
+                        "process); prefer --vmap-seeds for seeds")
     p.add_argument("--vmap-seeds", action="store_true",
                    help="train the seeds of each (task, method/variant) as one vmapped program in "
                         "one process (the trainer's --seeds): one compile, and on one GPU, where "
-                        "an update is latency-bound, far less time than the seeds one by one")
+                        "an update is latency-bound, far less time than the seeds one by one "
+                        "(H100: 3 seeds at 1.51x one seed's update rate)")
     p.add_argument("--only", nargs="+", help=argparse.SUPPRESS)  # one worker's runs (--jobs)
     return p
 
