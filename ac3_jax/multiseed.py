@@ -29,8 +29,8 @@ import numpy as np
 
 from ac3_jax.config import TrainConfig
 from ac3_jax.metrics import to_python
-from ac3_jax.train import (DemoArrays, RunLog, Trainer, _progress, bar_postfix, next_multiple,
-                           per_iteration, progress_step)
+from ac3_jax.train import (DemoArrays, RunLog, Trainer, bar_postfix, next_multiple, per_iteration,
+                           progress_step, start_schedules)
 
 
 def seed_configs(cfg: TrainConfig, seeds: list[int],
@@ -143,12 +143,7 @@ def train_seeds(cfg: TrainConfig, seeds: list[int], make_batch_env: Callable[[in
     if len(starts) != 1:
         raise ValueError(f"train_seeds: the seeds start from different steps {sorted(starts)}")
     step = starts.pop()
-    next_eval = next_multiple(step, cfg.eval_every)
-    next_ckpt = next_multiple(step, cfg.checkpoint_every)
-    next_log = next_multiple(step, cfg.log_every)
-    bar = _progress(cfg.progress, cfg.total_env_steps)
-    if bar is not None:
-        bar.update(step)
+    next_eval, next_ckpt, next_log, bar = start_schedules(cfg, step)
     t_log, step_log, upd_log = time.time(), step, [int(u) for u in upd_h]
 
     def per_seed(m: dict) -> list[dict[str, float]]:

@@ -364,6 +364,16 @@ def per_iteration(cfg: TrainConfig) -> int:
     return cfg.updates_per_iter if cfg.method == "bc" else cfg.transitions_per_iter
 
 
+def start_schedules(cfg: TrainConfig, step: int):
+    """(next eval step, next checkpoint step, next log step, progress bar or None) for a run
+    that stands at ``step``; the bar already shows ``step``."""
+    bar = _progress(cfg.progress, cfg.total_env_steps)
+    if bar is not None:
+        bar.update(step)
+    return (next_multiple(step, cfg.eval_every), next_multiple(step, cfg.checkpoint_every),
+            next_multiple(step, cfg.log_every), bar)
+
+
 def bar_postfix(row: dict, last_eval: dict) -> dict:
     return {
         "sps": f"{row['time/env_steps_per_s']:.0f}", "ups": f"{row['time/updates_per_s']:.0f}",
@@ -510,12 +520,7 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
 
     per_iter = per_iteration(cfg)
     step = progress_step(cfg, int(ts.env_steps), int(ts.agent.updates))
-    next_eval = next_multiple(step, cfg.eval_every)
-    next_ckpt = next_multiple(step, cfg.checkpoint_every)
-    next_log = next_multiple(step, cfg.log_every)
-    bar = _progress(cfg.progress, cfg.total_env_steps)
-    if bar is not None:
-        bar.update(step)
+    next_eval, next_ckpt, next_log, bar = start_schedules(cfg, step)
     t_log, step_log, upd_log = time.time(), step, int(ts.agent.updates)
 
     def do_eval(ts, step):
