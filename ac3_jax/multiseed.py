@@ -2,7 +2,9 @@
 seed axis and run through one jitted ``jax.vmap`` of the trainer's iteration and evaluator.
 
 On a GPU one update at batch 256 is about half pass latency (experiments/NOTES.md), so S seeds
-in one vmapped program should cost far less than S processes (not measured yet). The memory
+in one vmapped program cost far less than S processes: on an H100, 3 seeds ran 1.51× one
+seed's update rate, while processes side by side time-slice the GPU for no gain
+(experiments/results/concurrency_2026-12-15/). The memory
 is S train states (the replay buffers above all), plus, while they are stacked at the start,
 S more copies of the largest leaf.
 

@@ -384,8 +384,7 @@ def _now() -> str:
 
 
 def _has_checkpoints(run_dir: Path) -> bool:
-    ck = run_dir / "checkpoints"
-    return ck.is_dir() and any(p.is_dir() and p.name.isdigit() for p in ck.iterdir())
+    return _latest_checkpoint(run_dir) is not None
 
 
 def _count_lines(path: Path) -> int:
@@ -810,15 +809,10 @@ def run_parallel(specs: list[RunSpec], argv: list[str], grid_dir: Path, jobs: in
             group = pending.pop(0)
             folders = [sp.folder for sp in group]
             logs = [open(grid_dir / f"{f}.log", "ab") for f in folders]
-            if len(group) == 1:
-                proc = subprocess.Popen(base + ["--only", *folders], cwd=ROOT, env=env,
-                                        stdout=logs[0], stderr=subprocess.STDOUT)
-                thread = None
-            else:
-                proc = subprocess.Popen(base + ["--only", *folders], cwd=ROOT, env=env,
-                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-                thread = threading.Thread(target=tee, args=(proc.stdout, logs), daemon=True)
-                thread.start()
+            proc = subprocess.Popen(base + ["--only", *folders], cwd=ROOT, env=env,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            thread = threading.Thread(target=tee, args=(proc.stdout, logs), daemon=True)
+            thread.start()
             name = " + ".join(folders)
             running[name] = (proc, logs, thread, folders)
             log(f"[start] {name} (pid {proc.pid}, log{'s' if len(folders) > 1 else ''} "
@@ -826,8 +820,7 @@ def run_parallel(specs: list[RunSpec], argv: list[str], grid_dir: Path, jobs: in
         for name, (proc, logs, thread, folders) in list(running.items()):
             rc = proc.poll()
             if rc is not None:
-                if thread is not None:
-                    thread.join()
+                thread.join()
                 for f in logs:
                     f.close()
                 del running[name]
@@ -880,11 +873,7 @@ def main(argv: list[str] | None = None) -> dict:
                           f"{[sp.seed for sp in group]} vmapped")
                 done += len(group)
                 try:
-                    if len(group) == 1:
-                        sp = group[0]
-                        status[sp.folder] = run_one(sp, grid_dir / sp.folder, args.force)
-                    else:
-                        run_group(group, grid_dir, args.force, status=status)
+                    run_group(group, grid_dir, args.force, status=status)
                 except Exception as e:  # noqa: BLE001
                     failed = [sp.folder for sp in group if sp.folder not in status]
                     for f in failed:

@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from ac3_jax.config import AgentConfig, NetworkConfig, RewardConfig, load_preset  # noqa: E402
+from ac3_jax.multiseed import stack, unstack  # noqa: E402
 from ac3_jax.train import DemoArrays, Trainer  # noqa: E402
 
 
@@ -51,8 +52,6 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
         return jax.lax.scan(body, ts, None, length=n_updates)
 
     if seeds > 1:
-        from ac3_jax.multiseed import stack
-
         ts, const = stack([(ts, const) for _ in range(seeds)])
         f = jax.jit(jax.vmap(run), donate_argnums=(0,))
     else:
@@ -132,7 +131,7 @@ def main():
             # computed.
             for S in args.vmap_seeds:
                 r = time_updates(tr, ts, const, args.updates, args.repeats, S)
-                ts = jax.tree.map(lambda x: x[0], r.pop("ts")) if S > 1 else r.pop("ts")
+                ts = unstack(r.pop("ts"), 0) if S > 1 else r.pop("ts")
                 row = {"batch_size": bs, "dtype": dtype, "update_order": "fused" if fused else "sequential",
                        "vmapped_seeds": S, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
                        "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs * S}
