@@ -28,14 +28,19 @@ sets it when an episode ends in success, which relabels every stored transition 
 
 Sampling
 --------
-A start is drawn from ``valid_starts(storage, max(C, n))`` (see its docstring for the exact rule)
+A start is drawn from ``valid_starts(storage, max(C, n_max))`` (see its docstring for the exact rule)
 times optional non-negative weights, exactly (cumsum + searchsorted over the flattened ``[T*B]``
 array). Gathered windows never read past the episode's terminal row, never read an overwritten
 row, and frame stacks are gathered by index (frames are stored once).
 
-Everything is pure and jittable. ``batch_size``, ``chunk_len``, ``nstep``, ``frame_stack`` and the
+Everything is pure and jittable. ``batch_size``, ``chunk_len``, ``n_max``, ``frame_stack`` and the
 fractions are static: close over them (``functools.partial``) or mark them static. ``frame_stack``
 may be a dict (close over it) or a tuple of ``(key, F)`` pairs (hashable, usable as a static arg).
+
+The n-step horizon ``nstep`` (n) is a Python int or a traced int32 scalar. The n-step arrays of a
+``Batch`` have the static length ``n_max`` (default: ``nstep`` when it is an int, else ``chunk_len``)
+and are masked to window steps k < n, so configs that differ only in n (1 <= n <= n_max) can share
+one compiled, vmapped program; with an int n and the default n_max the shapes are n as before.
 """
 
 from __future__ import annotations
@@ -44,10 +49,12 @@ from typing import Mapping, Sequence, Union
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 Obs = dict[str, jax.Array]
 FrameStack = Union[Mapping[str, int], Sequence[tuple[str, int]], None]
+NStep = Union[int, jax.Array]  # n: a Python int or a (traced) int32 scalar
 
 
 # ------------------------------------------------------------------------------------------------
@@ -108,13 +115,15 @@ class Storage:
 
 @struct.dataclass
 class Batch:
-    """A sampled batch of N chunk / n-step windows (C = chunk length, n = n-step, F = frames).
+    """A sampled batch of N chunk / n-step windows (C = chunk length, n = n-step, F = frames;
+    the window arrays have the static length n_max >= n, n_max = n unless n is traced).
 
     obs: dict of [N, ...] or [N, F, ...] for frame-stacked keys (frames t-F+1..t, oldest first)
     actions: f32[N, C, A] executed chunk a_t..a_{t+C-1}, padded with the episode's last action
-    rewards, intrinsic: f32[N, n] rows t..t+n-1; 0 where mask is 0
-    terminated: bool[N, n] False where mask is 0
-    mask: f32[N, n] 1 for window steps k <= k_end (first k with terminated|truncated, else n-1)
+    rewards, intrinsic: f32[N, n_max] rows t..t+n_max-1; 0 where mask is 0
+    terminated: bool[N, n_max] False where mask is 0
+    mask: f32[N, n_max] 1 for window steps k <= k_end (first k with terminated|truncated, else
+      n-1), so 0 for every k >= n
     next_obs: dict like ``obs``, the observation at row t + n_eff (terminal obs if the episode
       ended inside the window)
     n_eff: int32[N] min(n, k_end + 1); bootstrap: bool[N] False iff terminated inside the window
@@ -301,7 +310,7 @@ def valid_starts(storage: Storage, chunk_len: int) -> jax.Array:
 
     So every row the window reads is written and none is overwritten (rows newer than a live row
     are live). For a demo storage (ptr = T) this makes every action row valid; online, only the
-    newest W rows of a still-running episode are excluded. ``sample`` uses W = max(C, n).
+    newest W rows of a still-running episode are excluded. ``sample`` uses W = max(C, n_max).
     """
     T = storage.capacity
     W = int(chunk_len)
@@ -402,22 +411,38 @@ def _gather_obs(
     return out
 
 
+def window_len(chunk_len: int, nstep: NStep, n_max: int | None = None) -> int:
+    """The static length of the n-step arrays: ``n_max``, by default ``nstep`` when it is a Python
+    int, else ``chunk_len`` (n <= C always holds for a valid config). An int ``nstep`` must
+    satisfy 1 <= nstep <= n_max; a traced one is trusted to."""
+    if n_max is None:
+        n_max = nstep if isinstance(nstep, (int, np.integer)) else chunk_len
+    n_max = int(n_max)
+    if n_max < 1:
+        raise ValueError(f"n_max={n_max} must be >= 1")
+    if isinstance(nstep, (int, np.integer)) and not 1 <= nstep <= n_max:
+        raise ValueError(f"nstep={nstep} must satisfy 1 <= nstep <= n_max={n_max}")
+    return n_max
+
+
 def _gather(
     storage: Storage,
     flat: jax.Array,
     ok: jax.Array,
     chunk_len: int,
-    nstep: int,
+    nstep: NStep,
     fs: dict[str, int],
     source: int,
+    n_max: int | None = None,
 ) -> Batch:
     """Build the Batch for flat physical indices ``flat`` (int32[N], = row * B + env)."""
     T, B = storage.capacity, storage.num_envs
     S = storage.success_table.shape[0]
-    C, n = int(chunk_len), int(nstep)
+    C, L = int(chunk_len), window_len(chunk_len, nstep, n_max)
+    n = jnp.asarray(nstep, jnp.int32)
     p, b = flat // B, flat % B
     t = _logical(storage, p)
-    W = max(C, n)
+    W = max(C, L)
     offs = jnp.arange(W)[None, :]
     rows = jnp.mod(t[:, None] + offs, T)  # [N, W] physical
     bcol = b[:, None]
@@ -429,8 +454,8 @@ def _gather(
     j = jnp.minimum(jnp.arange(C)[None, :], first[:, None])
     actions = storage.action[jnp.mod(t[:, None] + j, T), bcol]
 
-    # n-step window
-    k = jnp.arange(n)[None, :]
+    # n-step window over L static steps, masked to k < n and to the episode end
+    k = jnp.arange(L)[None, :]
     k_end = jnp.minimum(first, n - 1)  # last in-episode window step
     mask_b = k <= k_end[:, None]
     mask = mask_b.astype(jnp.float32)
@@ -471,21 +496,24 @@ def sample(
     key: jax.Array,
     batch_size: int,
     chunk_len: int,
-    nstep: int,
+    nstep: NStep,
     weights: jax.Array | None = None,
     frame_stack: FrameStack = None,
     source: int = 0,
+    n_max: int | None = None,
 ) -> Batch:
     """Sample ``batch_size`` (N) windows with replacement, proportional to
-    ``valid_starts(storage, max(C, n)) * weights`` (weights: optional f32[T, B], e.g.
+    ``valid_starts(storage, max(C, n_max)) * weights`` (weights: optional f32[T, B], e.g.
     :func:`success_weights`). All weights zero: ``valid`` is False everywhere, values finite.
 
-    See :class:`Batch` for the fields. ``source`` only fills ``Batch.source``.
+    See :class:`Batch` for the fields and :func:`window_len` for ``n_max``. ``source`` only
+    fills ``Batch.source``.
     """
     fs = _normalise_frame_stack(frame_stack)
-    w = _start_weights(storage, max(int(chunk_len), int(nstep)), weights).reshape(-1)
+    L = window_len(chunk_len, nstep, n_max)
+    w = _start_weights(storage, max(int(chunk_len), L), weights).reshape(-1)
     flat, ok = _draw(key, w, int(batch_size))
-    return _gather(storage, flat, ok, chunk_len, nstep, fs, source)
+    return _gather(storage, flat, ok, chunk_len, nstep, fs, source, L)
 
 
 def _select(pick_second: jax.Array, first: Batch, second: Batch) -> Batch:
@@ -502,16 +530,17 @@ def _mixed_part(
     key: jax.Array,
     n: int,
     chunk_len: int,
-    nstep: int,
+    nstep: NStep,
     demo_fraction: float | jax.Array | None,
     w_on: jax.Array | None,
     w_dm: jax.Array | None,
     fs: dict[str, int],
     tables: tuple[DrawTable, DrawTable] | None = None,
+    n_max: int | None = None,
 ) -> Batch:
     k_src, k_on, k_dm = jax.random.split(key, 3)
     if tables is None:
-        tables = _tables(online, demos, chunk_len, nstep, w_on, w_dm)
+        tables = _tables(online, demos, chunk_len, nstep, w_on, w_dm, n_max)
     t_on, t_dm = tables
     tot_on, tot_dm = t_on.cs[-1], t_dm.cs[-1]
     if demo_fraction is None:
@@ -522,13 +551,14 @@ def _mixed_part(
     is_demo = jax.random.uniform(k_src, (n,)) < p_demo
     f_on, ok_on = _draw_from(k_on, t_on, n)
     f_dm, ok_dm = _draw_from(k_dm, t_dm, n)
-    b_on = _gather(online, f_on, ok_on, chunk_len, nstep, fs, 0)
-    b_dm = _gather(demos, f_dm, ok_dm, chunk_len, nstep, fs, 1)
+    b_on = _gather(online, f_on, ok_on, chunk_len, nstep, fs, 0, n_max)
+    b_dm = _gather(demos, f_dm, ok_dm, chunk_len, nstep, fs, 1, n_max)
     return _select(is_demo, b_on, b_dm)
 
 
-def _tables(online, demos, chunk_len, nstep, w_on=None, w_dm=None) -> tuple[DrawTable, DrawTable]:
-    W = max(int(chunk_len), int(nstep))
+def _tables(online, demos, chunk_len, nstep, w_on=None, w_dm=None,
+            n_max=None) -> tuple[DrawTable, DrawTable]:
+    W = max(int(chunk_len), window_len(chunk_len, nstep, n_max))
     return (draw_table(_start_weights(online, W, w_on).reshape(-1)),
             draw_table(_start_weights(demos, W, w_dm).reshape(-1)))
 
@@ -541,14 +571,16 @@ class MixedTables:
     succ: tuple | None  # (online, demo) DrawTables of the success-only part (merged batch)
 
 
-def prepare_mixed(online: Storage, demos: Storage, chunk_len: int, nstep: int,
-                  merged: bool = False) -> MixedTables:
+def prepare_mixed(online: Storage, demos: Storage, chunk_len: int, nstep: NStep,
+                  merged: bool = False, n_max: int | None = None) -> MixedTables:
     """Precompute the draw tables of ``sample_mixed`` (valid starts, cumsums). The update scan
-    reuses them for every update of an iteration instead of rescanning the buffers each time."""
+    reuses them for every update of an iteration instead of rescanning the buffers each time.
+    Pass the ``nstep`` / ``n_max`` that ``sample_mixed`` gets (only the window length counts)."""
     succ = None
     if merged:
-        succ = _tables(online, demos, chunk_len, nstep, success_weights(online), success_weights(demos))
-    return MixedTables(rest=_tables(online, demos, chunk_len, nstep), succ=succ)
+        succ = _tables(online, demos, chunk_len, nstep, success_weights(online),
+                       success_weights(demos), n_max)
+    return MixedTables(rest=_tables(online, demos, chunk_len, nstep, n_max=n_max), succ=succ)
 
 
 def sample_mixed(
@@ -557,13 +589,14 @@ def sample_mixed(
     key: jax.Array,
     batch_size: int,
     chunk_len: int,
-    nstep: int,
+    nstep: NStep,
     demo_fraction: float | jax.Array | None = None,
     success_only_fraction: float | None = None,
     frame_stack: FrameStack = None,
     online_weights: jax.Array | None = None,
     demo_weights: jax.Array | None = None,
     tables: MixedTables | None = None,
+    n_max: int | None = None,
 ) -> Batch:
     """Sample N windows from an online storage and a demo storage (same obs keys and shapes).
 
@@ -580,7 +613,8 @@ def sample_mixed(
 
     ``Batch.source`` is 0 for online samples, 1 for demo samples; ``Batch.index`` refers to it.
     ``tables`` (from :func:`prepare_mixed` with no extra weights) skips recomputing the draw
-    tables; the per-storage weights are then ignored.
+    tables; the per-storage weights are then ignored. ``nstep`` / ``n_max``: see
+    :func:`window_len`.
     """
     fs = _normalise_frame_stack(frame_stack)
     N = int(batch_size)
@@ -593,7 +627,7 @@ def sample_mixed(
             _mixed_part(
                 online, demos, k_succ, n_succ, chunk_len, nstep, demo_fraction,
                 success_weights(online), success_weights(demos), fs,
-                None if tables is None else tables.succ,
+                None if tables is None else tables.succ, n_max,
             )
         )
     if N - n_succ > 0:
@@ -601,7 +635,7 @@ def sample_mixed(
             _mixed_part(
                 online, demos, k_rest, N - n_succ, chunk_len, nstep, demo_fraction,
                 online_weights, demo_weights, fs,
-                None if tables is None else tables.rest,
+                None if tables is None else tables.rest, n_max,
             )
         )
     if len(parts) == 1:

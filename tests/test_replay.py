@@ -501,3 +501,67 @@ def test_prepared_tables_match_direct_sampling(stream, succ):
                                  frame_stack=fs, tables=tables)
     for a, b in zip(jax.tree.leaves(direct), jax.tree.leaves(cached)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# ------------------------------------------------------------------------------------------------
+# Traced n (configs that differ only in n share one program)
+# ------------------------------------------------------------------------------------------------
+TRACES["traced"] = 0
+
+
+def _traced(storage, demos, key, n):
+    """sample and sample_mixed (with prepared tables) for a traced n over a window of C steps."""
+    TRACES["traced"] += 1
+    fs = tuple(FS.items())
+    one = replay.sample(storage, key, N, C, n, frame_stack=fs, n_max=C)
+    tables = replay.prepare_mixed(storage, demos, C, n, merged=True, n_max=C)
+    mixed = replay.sample_mixed(storage, demos, key, N, C, n, success_only_fraction=0.5,
+                                frame_stack=fs, tables=tables, n_max=C)
+    return one, mixed
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _static(storage, demos, key, n):
+    fs = tuple(FS.items())
+    one = replay.sample(storage, key, N, C, n, frame_stack=fs)
+    tables = replay.prepare_mixed(storage, demos, C, n, merged=True)
+    mixed = replay.sample_mixed(storage, demos, key, N, C, n, success_only_fraction=0.5,
+                                frame_stack=fs, tables=tables)
+    return one, mixed
+
+
+traced_j = jax.jit(_traced)
+
+
+@pytest.mark.parametrize("n", [1, 2, C])
+def test_traced_nstep_equals_static(stream, n):
+    """n as a traced int32 over a C-step window gives the static-n batch, its window arrays
+    padded with zeros (mask 0) to C steps: same draws, n_eff, bootstrap, next_obs. One trace
+    serves every n."""
+    st = stream["snaps"][77]
+    dm, _ = make_demos()
+    key = jax.random.key(20 + n)
+    static = _static(st, dm, key, n)
+    traced = traced_j(st, dm, key, jnp.int32(n))
+    for s_b, t_b in zip(static, traced):
+        s_b, t_b = jax.tree.map(np.asarray, s_b), jax.tree.map(np.asarray, t_b)
+        assert s_b.rewards.shape == (N, n) and t_b.rewards.shape == (N, C)
+        for f in ("rewards", "intrinsic", "terminated", "mask"):
+            np.testing.assert_array_equal(getattr(t_b, f)[:, :n], getattr(s_b, f), err_msg=f)
+            assert not getattr(t_b, f)[:, n:].any(), f
+        for f in ("actions", "n_eff", "bootstrap", "success", "step", "valid", "index", "source"):
+            np.testing.assert_array_equal(getattr(t_b, f), getattr(s_b, f), err_msg=f)
+        for k in s_b.obs:
+            np.testing.assert_array_equal(t_b.obs[k], s_b.obs[k])
+            np.testing.assert_array_equal(t_b.next_obs[k], s_b.next_obs[k])
+    if n == C:  # episode ends inside the window, both with and without bootstrap
+        one = jax.tree.map(np.asarray, traced[0])
+        assert np.any((one.n_eff < n) & one.bootstrap) and np.any((one.n_eff < n) & ~one.bootstrap)
+    assert TRACES["traced"] == 1
+
+
+def test_window_len():
+    assert replay.window_len(C, 2) == 2 and replay.window_len(C, jnp.int32(2)) == C
+    assert replay.window_len(C, 2, n_max=C) == C
+    with pytest.raises(ValueError, match="nstep=5"):
+        replay.window_len(C, 5, n_max=C)
