@@ -224,10 +224,12 @@ class Agent:
             chunk = jnp.clip(chunk + noise, -1.0, 1.0)
         return chunk
 
-    def q_diagnostics(self, state: AgentState, batch) -> dict:
+    def q_diagnostics(self, state: AgentState, batch, nstep: int | jax.Array | None = None) -> dict:
         """Gradient of min-Q at the executed chunk w.r.t. its actions, split into the chunk head
-        (first n actions, which enter the n-step target) and tail; plus Q at π(s)."""
-        n = self.cfg.nstep
+        (first n actions, which enter the n-step target) and tail (0 when n = C): the valid
+        samples' mean per-action gradient norm over k < n and over k >= n. ``nstep``: n, a
+        Python int or a traced int32 scalar (default ``cfg.nstep``)."""
+        n = jnp.asarray(self.cfg.nstep if nstep is None else nstep, jnp.int32)
 
         def q_of(actions):
             # Samples are independent, so the gradient of the sum is each sample's own gradient.
@@ -235,8 +237,13 @@ class Agent:
 
         g = jax.grad(q_of)(batch.actions)  # [N, C, A] per-sample dQ/dA
         per = jnp.sqrt((g**2).sum(-1))  # [N, C]
+        C = per.shape[1]
+        in_head = (jnp.arange(C) < n).astype(jnp.float32)  # [C]
+        n_f = n.astype(jnp.float32)
+        head_per = (per * in_head).sum(1) / n_f  # [N] mean over k < n
+        tail_per = (per * (1.0 - in_head)).sum(1) / jnp.maximum(C - n_f, 1.0)  # 0 when n = C
         w = batch.valid.astype(jnp.float32)
         denom = jnp.maximum(w.sum(), 1.0)
-        head = (per[:, :n].mean(1) * w).sum() / denom
-        tail = (per[:, n:].mean(1) * w).sum() / denom if n < per.shape[1] else jnp.zeros(())
+        head = (head_per * w).sum() / denom
+        tail = (tail_per * w).sum() / denom
         return {"q/grad_head": head, "q/grad_tail": tail}

@@ -174,3 +174,42 @@ def test_checkpoint_signature_is_stable_across_processes_for_mjx_states():
                              env={**__import__('os').environ, "JAX_PLATFORMS": "cpu"})
         sigs.append([l for l in out.stdout.splitlines() if l.startswith("SIG")][0])
     assert sigs[0] == sigs[1]
+
+
+def _pad_window(batch: Batch, L: int) -> Batch:
+    """The batch a traced n gives over an L-step window: window arrays padded with zeros."""
+    pad = lambda x: jnp.pad(x, ((0, 0), (0, L - x.shape[1])))
+    return batch.replace(rewards=pad(batch.rewards), intrinsic=pad(batch.intrinsic),
+                         terminated=pad(batch.terminated), mask=pad(batch.mask))
+
+
+def test_padded_window_gives_the_same_target_and_diagnostics():
+    """A traced n's batch (window padded to C steps, n_eff as for n) gives the static n's critic
+    target, the one term of the losses that reads the window (so the same losses and gradients);
+    q_diagnostics with a traced n splits the chunk at n."""
+    agent = _agent()
+    batch = _batch(jax.random.PRNGKey(0))
+    batch = batch.replace(intrinsic=jax.random.uniform(jax.random.PRNGKey(5), (N, n)),
+                          n_eff=batch.n_eff.at[2].set(1), mask=batch.mask.at[2, 1].set(0.0),
+                          rewards=batch.rewards.at[2, 1].set(0.0))  # an in-window episode end
+    padded = _pad_window(batch, C)
+    state = jax.jit(agent.init)(jax.random.PRNGKey(1), batch.obs)  # jitted: faster on CPU
+    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.9, state.critic))
+    key = jax.random.PRNGKey(2)
+
+    @jax.jit
+    def run(state, batch, padded, nstep):
+        next_a = agent.actor_apply(state.actor, batch.next_obs)
+        y = [losses.critic_target(agent.critic_apply, state.critic_target, next_a, b, key, agent.cfg)
+             for b in (batch, padded)]
+        g = jax.grad(lambda a: agent.critic_apply(state.critic, batch.obs, a).min(0).sum())(batch.actions)
+        return y, [agent.q_diagnostics(state, batch, k) for k in (nstep, nstep + C - n)], g
+
+    (y, y_pad), (diag, diag_c), g = run(state, batch, padded, jnp.int32(n))
+    np.testing.assert_allclose(y_pad, y, rtol=1e-6, atol=1e-7)
+    # head/tail: the valid samples' mean per-action gradient norm over k < n and k >= n
+    per = np.sqrt((np.asarray(g) ** 2).sum(-1))[np.asarray(batch.valid)]
+    np.testing.assert_allclose(diag["q/grad_head"], per[:, :n].mean(1).mean(), rtol=1e-5)
+    np.testing.assert_allclose(diag["q/grad_tail"], per[:, n:].mean(1).mean(), rtol=1e-5)
+    np.testing.assert_allclose(diag_c["q/grad_head"], per.mean(1).mean(), rtol=1e-5)
+    assert float(diag_c["q/grad_tail"]) == 0.0  # n = C: no tail
