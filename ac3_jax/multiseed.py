@@ -1,5 +1,8 @@
 """Several seeds of one config trained in one process: their train states stacked on a leading
 seed axis and run through one jitted ``jax.vmap`` of the trainer's iteration and evaluator.
+More generally (``train_members``), runs whose configs differ only in the seed, the run folder and
+``agent.nstep``: n is then a traced per-run value (``train.Hyper``) over a window of
+``agent.chunk_len`` steps masked to k < n, so the n-C ablation's C = 16 variants share a program.
 
 On a GPU one update at batch 256 is about half pass latency (experiments/NOTES.md), so S seeds
 in one vmapped program cost far less than S processes: on an H100, 3 seeds ran 1.51× one
@@ -13,9 +16,12 @@ derivation (``PRNGKey(s)`` split into init and eval keys), the same ``Trainer.in
 iteration (vmap may reorder float reductions, so losses agree to float rounding, not bit for
 bit), the same schedules. Each seed writes its own run folder, laid out as a single run's
 (config.json with its seed, metrics.jsonl/CSV/TensorBoard with the same rows, checkpoints of its
-own slice of the state, summary.json with ``"vmapped_seeds": S`` added), so the diagnostics,
-``experiments.run``'s readers and ``train(resume=True)`` of one seed work on it. Shared by all
-seeds: the wall clock (time/*, wall_s, max_wall_s), the progress bar. No videos.
+own slice of the state, summary.json with ``"vmapped_seeds": S`` added — S counts the runs of
+the program, whatever they differ in), so the diagnostics, ``experiments.run``'s readers and
+``train(resume=True)`` of one seed work on it. Shared by all seeds: the wall clock (time/*,
+wall_s, max_wall_s), the progress bar. No videos. A run with its own n is likewise
+``train(its config)``: the same draws (the start window is max(C, n) = C either way), its n-step
+rewards padded with zeros to C steps, so losses agree to float rounding.
 """
 
 from __future__ import annotations
@@ -29,10 +35,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ac3_jax.config import TrainConfig
+from ac3_jax.config import TrainConfig, validate
 from ac3_jax.metrics import to_python
-from ac3_jax.train import (DemoArrays, RunLog, Trainer, bar_postfix, next_multiple, per_iteration,
-                           progress_step, start_schedules)
+from ac3_jax.train import (DemoArrays, Hyper, RunLog, Trainer, bar_postfix, next_multiple,
+                           per_iteration, progress_step, start_schedules)
+
+MEMBER_FIELDS = ("seed", "run_dir", "agent.nstep")
+"""The config fields in which the runs of one vmapped program may differ."""
 
 
 def seed_configs(cfg: TrainConfig, seeds: list[int],
@@ -59,10 +68,41 @@ def seed_configs(cfg: TrainConfig, seeds: list[int],
         else:
             run_dir = cfg.run_dir
         out.append(dataclasses.replace(cfg, seed=s, run_dir=run_dir))
-    dirs = [c.resolved_run_dir().resolve() for c in out]
-    if len(set(dirs)) != len(dirs):
-        raise ValueError(f"train_seeds: seeds {seeds} would share run folders {[str(d) for d in dirs]}")
+    _check_folders(out)
     return out
+
+
+def _check_folders(cfgs: list[TrainConfig]) -> None:
+    dirs = [c.resolved_run_dir().resolve() for c in cfgs]
+    if len(set(dirs)) != len(dirs):
+        raise ValueError(f"vmapped runs (seeds {[c.seed for c in cfgs]}) would share run folders "
+                         f"{[str(d) for d in dirs]}")
+
+
+def _leaves(cfg: Any, prefix: str = "") -> dict[str, Any]:
+    """{dotted field name: value} of a config, nested config groups flattened."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out.update(_leaves(v, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = v
+    return out
+
+
+def check_members(cfgs: list[TrainConfig]) -> None:
+    """ValueError unless the configs agree on every field but ``MEMBER_FIELDS``; the message
+    names each differing field with its values per run."""
+    if not cfgs:
+        raise ValueError("train_members: no configs given")
+    flat = [_leaves(c) for c in cfgs]
+    diff = [k for k in flat[0] if k not in MEMBER_FIELDS and any(f[k] != flat[0][k] for f in flat)]
+    if diff:
+        raise ValueError("vmapped runs must agree on every config field but "
+                         f"{', '.join(MEMBER_FIELDS)}; they differ in "
+                         + "; ".join(f"{k} ({[f[k] for f in flat]})" for k in diff))
+    _check_folders(cfgs)
 
 
 def stack(trees: list[Any]) -> Any:
@@ -115,9 +155,23 @@ def train_seeds(cfg: TrainConfig, seeds: list[int], make_batch_env: Callable[[in
     """Trains (or resumes, with ``cfg.resume``) the runs of ``cfg`` with these seeds as one
     vmapped program; returns their summaries in the order of ``seeds`` (each also written as
     that seed's summary.json). ``run_dirs``: the seeds' folders (default: see seed_configs)."""
-    cfgs = seed_configs(cfg, seeds, run_dirs)
-    S = len(cfgs)
+    return train_members(seed_configs(cfg, seeds, run_dirs), make_batch_env, demos, log)
+
+
+def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
+                  demos: DemoArrays, log: Callable[[str], None] = print) -> list[dict]:
+    """Trains (or resumes, with ``resume``) these runs as one vmapped program; returns their
+    summaries in order (each also written as that run's summary.json, config.json its own
+    config). The configs may differ only in ``MEMBER_FIELDS`` (else ValueError naming the
+    fields). Runs of one n use the config's static n (the seeds program of ``train_seeds``); runs
+    that differ in n take it as a traced ``Hyper`` over a window of agent.chunk_len steps."""
+    check_members(cfgs)
+    for c in cfgs:
+        validate(c)  # the trainer validates the first; n must fit each run's chunk
+    cfg, S = cfgs[0], len(cfgs)
     trainer = Trainer(cfg, make_batch_env, demos)
+    nsteps = [c.agent.nstep for c in cfgs]
+    hyper = Hyper(nstep=jnp.asarray(nsteps, jnp.int32)) if len(set(nsteps)) > 1 else None
     runs = [RunLog(c) for c in cfgs]
     resume = _resume_decision(cfgs, runs)  # before the (slow) inits
     if cfg.video_episodes > 0:
@@ -143,7 +197,7 @@ def train_seeds(cfg: TrainConfig, seeds: list[int], make_batch_env: Callable[[in
     env_h, upd_h = (np.asarray(x) for x in jax.device_get((ts.env_steps, ts.agent.updates)))
     starts = {progress_step(cfg, int(e), int(u)) for e, u in zip(env_h, upd_h)}
     if len(starts) != 1:
-        raise ValueError(f"train_seeds: the seeds start from different steps {sorted(starts)}")
+        raise ValueError(f"train_members: the runs start from different steps {sorted(starts)}")
     step = starts.pop()
     next_eval, next_ckpt, next_log, bar = start_schedules(cfg, step)
     t_log, step_log, upd_log = time.time(), step, [int(u) for u in upd_h]
@@ -161,7 +215,7 @@ def train_seeds(cfg: TrainConfig, seeds: list[int], make_batch_env: Callable[[in
         do_eval(ts, 0)
     stopped_early = False
     while step < cfg.total_env_steps and not stopped_early:
-        ts, m = trainer.vmapped_iteration(ts, const)  # the old ts is donated: never reuse it
+        ts, m = trainer.vmapped_iteration(ts, const, hyper)  # the old ts is donated: never reuse it
         step += per_iter
         stopped_early = cfg.max_wall_s > 0 and time.time() - t0 > cfg.max_wall_s
         final = step >= cfg.total_env_steps or stopped_early

@@ -5,7 +5,8 @@ Data flow of one iteration (all on device, one ``jax.jit``, train state donated)
   → anchor reward (goal latents vs demo bank) → replay.add + success relabelling      × E
   replay.sample_mixed (demos ∪ online) → critic n-step TD → success-masked actor → soft target × U
 The host loop only logs, evaluates and checkpoints (``RunLog``: one run folder's files);
-``ac3_jax.multiseed`` runs several seeds through one vmapped iteration with the same host loop.
+``ac3_jax.multiseed`` runs several seeds (and n-step horizons, through ``Hyper``) through one
+vmapped iteration with the same host loop.
 
 ``ac3_jax`` never imports ``envs``: ``Trainer`` takes a factory ``make_batch_env(num_envs)``
 returning an object with the BatchEnv protocol (``reset(key)``, ``step(state, action)``,
@@ -67,6 +68,19 @@ class TrainState:
     env_steps: jax.Array  # int32 [] transitions collected (method=bc: always 0)
     iteration: jax.Array  # int32 []
     frames: Any = None  # framestack.FrameStack of the envs' pixels (pixel mode only)
+
+
+@struct.dataclass
+class Hyper:
+    """Per-run values that are traced instead of static: the iteration takes them as an argument,
+    so runs that differ only in them share one compiled (vmapped) program. ``None`` in place of
+    a Hyper: the config's static values. Not saved in checkpoints (each run's config has them).
+
+    nstep: int32 [] the n-step horizon n (1 <= n <= agent.chunk_len); the n-step window then has
+      the static length agent.chunk_len, masked to k < n (``replay.window_len``).
+    """
+
+    nstep: jax.Array
 
 
 def float_keys(spec: dict) -> tuple[str, ...]:
@@ -219,27 +233,36 @@ class Trainer:
         )
         return ts, m
 
-    def _tables(self, online, const):
+    def _nstep(self, hyper: Hyper | None) -> tuple[int | jax.Array, int]:
+        """(n, n_max): the config's static n and window n, or hyper's traced n over a window of
+        agent.chunk_len steps."""
+        a = self.cfg.agent
+        return (a.nstep, a.nstep) if hyper is None else (hyper.nstep, a.chunk_len)
+
+    def _tables(self, online, const, hyper: Hyper | None = None):
         """Draw tables for this iteration's update scan (the buffers do not change during it)."""
         a = self.cfg.agent
         if self.cfg.method == "bc":
             return None
         merged = self.cfg.merged_batch or a.actor_batch == "success"
-        return replay.prepare_mixed(online, const.demos, a.chunk_len, a.nstep, merged)
+        n, n_max = self._nstep(hyper)
+        return replay.prepare_mixed(online, const.demos, a.chunk_len, n, merged, n_max)
 
-    def _sample(self, online, const, key, tables=None, success_only: bool = False):
+    def _sample(self, online, const, key, tables=None, success_only: bool = False,
+                hyper: Hyper | None = None):
         """A normalised (and, for pixels, augmented) batch; ``success_only``: every sample from a
         successful episode (the actor's own batch for agent.actor_batch='success')."""
         cfg, a = self.cfg, self.cfg.agent
+        n, n_max = self._nstep(hyper)
         if cfg.method == "bc":
-            batch = replay.sample(const.demos, key, a.batch_size, a.chunk_len, a.nstep,
-                                  frame_stack=self.frame_stack)
+            batch = replay.sample(const.demos, key, a.batch_size, a.chunk_len, n,
+                                  frame_stack=self.frame_stack, n_max=n_max)
         else:
             batch = replay.sample_mixed(
-                online, const.demos, key, a.batch_size, a.chunk_len, a.nstep,
+                online, const.demos, key, a.batch_size, a.chunk_len, n,
                 demo_fraction=None if cfg.demo_fraction < 0 else cfg.demo_fraction,
                 success_only_fraction=1.0 if success_only else (0.5 if cfg.merged_batch else None),
-                frame_stack=self.frame_stack, tables=tables,
+                frame_stack=self.frame_stack, tables=tables, n_max=n_max,
             )
         obs, next_obs = const.obs_norm(batch.obs), const.obs_norm(batch.next_obs)
         if self.pixels:
@@ -251,18 +274,19 @@ class Trainer:
                 next_obs["pixels"] = augment.random_shift(k_n, next_obs["pixels"], cfg.augment_pad)
         return batch.replace(obs=obs, next_obs=next_obs)
 
-    def _update_step(self, ts: TrainState, const: Constants, tables=None):
+    def _update_step(self, ts: TrainState, const: Constants, tables=None,
+                     hyper: Hyper | None = None):
         key, k_s, k_u, k_a = jax.random.split(ts.key, 4)
-        batch = self._sample(ts.online, const, k_s, tables)
+        batch = self._sample(ts.online, const, k_s, tables, hyper=hyper)
         actor_batch = None
         if self.cfg.method == "ac3" and self.cfg.agent.actor_batch == "success":
-            actor_batch = self._sample(ts.online, const, k_a, tables, success_only=True)
+            actor_batch = self._sample(ts.online, const, k_a, tables, success_only=True, hyper=hyper)
         agent, m = self.agent.update(ts.agent, batch, k_u, actor_batch)
         m["batch/valid_frac"] = batch.valid.mean()
         m["batch/success_frac"] = jnp.logical_and(batch.valid, batch.success).mean()
         return ts.replace(agent=agent, key=key), (m, batch)
 
-    def _iteration_impl(self, ts: TrainState, const: Constants):
+    def _iteration_impl(self, ts: TrainState, const: Constants, hyper: Hyper | None = None):
         self.trace_count += 1  # Python side effect: runs only while tracing
         cfg = self.cfg
         env_m = {}
@@ -271,10 +295,10 @@ class Trainer:
                                       length=cfg.env_steps_per_iter)
             env_m = jax.tree.map(lambda x: x.sum(0), env_ms)
 
-        tables = self._tables(ts.online, const)
+        tables = self._tables(ts.online, const, hyper)
 
         def upd(c, _):
-            c, (m, _) = self._update_step(c, const, tables)
+            c, (m, _) = self._update_step(c, const, tables, hyper)
             return c, m
 
         ts, upd_ms = jax.lax.scan(upd, ts, None, length=cfg.updates_per_iter)
@@ -284,13 +308,16 @@ class Trainer:
                 m[k] = v.max(0)
         if cfg.method == "ac3":
             key, k_s = jax.random.split(ts.key)
-            m.update(self.agent.q_diagnostics(ts.agent, self._sample(ts.online, const, k_s, tables)))
+            batch = self._sample(ts.online, const, k_s, tables, hyper=hyper)
+            m.update(self.agent.q_diagnostics(ts.agent, batch, self._nstep(hyper)[0]))
             ts = ts.replace(key=key)
         m.update(env_m)
         return ts.replace(iteration=ts.iteration + 1), m
 
-    def iteration(self, ts: TrainState, const: Constants):
-        return self._iteration(ts, const)
+    def iteration(self, ts: TrainState, const: Constants, hyper: Hyper | None = None):
+        """One jitted iteration (``ts`` donated). ``hyper``: traced per-run values (``Hyper``)
+        in place of the config's static ones; None and a Hyper compile separately."""
+        return self._iteration(ts, const, hyper)
 
     @property
     def compile_count(self) -> int:
@@ -302,17 +329,18 @@ class Trainer:
         return self.evaluator(ts.agent.actor, const.obs_norm, key)
 
     # ---- several seeds on a leading axis (ac3_jax.multiseed) ---------------------------------
-    def _vmapped_impl(self, ts: TrainState, const: Constants):
+    def _vmapped_impl(self, ts: TrainState, const: Constants, hyper: Hyper | None = None):
         self.vmapped_trace_count += 1  # runs only while tracing
-        return jax.vmap(self._iteration_impl)(ts, const)
+        return jax.vmap(self._iteration_impl)(ts, const, hyper)
 
-    def vmapped_iteration(self, ts: TrainState, const: Constants):
-        """One iteration of S seeds at once: ``ts`` and ``const`` stacked on a leading seed axis
-        (every leaf [S, ...]); one jit of ``jax.vmap`` of the iteration, the stacked train state
+    def vmapped_iteration(self, ts: TrainState, const: Constants, hyper: Hyper | None = None):
+        """One iteration of S runs at once: ``ts`` and ``const`` stacked on a leading axis
+        (every leaf [S, ...]), and ``hyper`` (a ``Hyper`` of [S] leaves, or None: the config's
+        static values for all); one jit of ``jax.vmap`` of the iteration, the stacked train state
         donated (do not use ``ts`` after the call). Metrics come back as [S, ...]."""
         if self._vmapped is None:
             self._vmapped = jax.jit(self._vmapped_impl, donate_argnums=(0,))
-        return self._vmapped(ts, const)
+        return self._vmapped(ts, const, hyper)
 
     @property
     def vmapped_compile_count(self) -> int:
@@ -675,6 +703,29 @@ def main(argv: list[str] | None = None) -> dict | list[dict]:
                     write_video=lambda traj, fin, path: write_eval_gif(env, traj, fin, path, cfg.video_size))
     print(json.dumps(summary, indent=2))
     return summary
+
+
+def main_members(argvs: list[list[str]]) -> list[dict]:
+    """The runs of these single-run CLI argvs (each as ``main`` takes it, with ``--seed`` and its
+    own ``--run-dir``) trained as one vmapped program (``ac3_jax.multiseed.train_members``: the
+    configs may differ only in seed, run folder and agent.nstep); returns their summaries.
+    ``experiments.run --vmap-seeds`` calls it for the n-step variants of an ablation."""
+    from ac3_jax.multiseed import check_members, train_members
+
+    cfgs = []
+    for argv in argvs:
+        argv, seeds = pop_seeds(list(argv))
+        if seeds is not None:
+            raise ValueError("main_members: give each run --seed, not --seeds")
+        cfgs.append(build_config(argv))
+    check_members(cfgs)  # before the task and demos are built
+    env, make_batch_env, arrays = build_task(cfgs[0])
+    print(f"task={cfgs[0].task} method={cfgs[0].method} obs={cfgs[0].obs} preset={cfgs[0].preset} "
+          f"device={jax.devices()[0].device_kind} demos={len(arrays.lengths)} runs (seed, nstep)="
+          f"{[(c.seed, c.agent.nstep) for c in cfgs]} (vmapped)")
+    summaries = train_members(cfgs, make_batch_env, arrays)
+    print(json.dumps(summaries, indent=2))
+    return summaries
 
 
 def write_eval_gif(env, trajectory, finished_by, path: Path, size: int, fps: int = 20) -> None:
