@@ -13,8 +13,11 @@ other in this process, into ``<out-root>/<name>/<task>-<label>-s<seed>/`` (out-r
 seed — train as one vmapped program (``ac3_jax.multiseed.train_seeds``, the trainer's
 ``--seeds``: one jitted iteration for all seeds, one compile), into the same run folders, with
 the same markers, logs and summary as separate runs; under ``--jobs`` such a group is one
-worker. Without it, seeds run one after the other, each with its own compile (see the
-compilation cache below).
+worker. Variants whose overrides differ only in ``agent.nstep`` join one group too (n is then a
+traced per-run value, ``ac3_jax.multiseed.train_members`` through the trainer's
+``main_members``): the ``nC`` ablation trains as two programs, its four C = 16 variants (all
+seeds) in one and 4-4 in the other. Without the flag, runs go one after the other, each with its
+own compile (see the compilation cache below).
 
 Re-running the same command skips every run whose ``summary.json`` exists (``--force`` deletes
 the run folder and trains it again); a run folder with checkpoints but no summary (interrupted)
@@ -296,7 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train the seeds of each (task, method/variant) as one vmapped program in "
                         "one process (the trainer's --seeds): one compile, and on one GPU, where "
                         "an update is latency-bound, far less time than the seeds one by one "
-                        "(H100: 3 seeds at 1.51x one seed's update rate)")
+                        "(H100: 3 seeds at 1.51x one seed's update rate); ablation variants that "
+                        "differ only in agent.nstep join one program (nC: two programs)")
     p.add_argument("--only", nargs="+", help=argparse.SUPPRESS)  # one worker's runs (--jobs)
     return p
 
@@ -466,22 +470,32 @@ def _prepare(sp: RunSpec, run_dir: Path, force: bool, log) -> tuple[bool, dict] 
     return resume, marker
 
 
-def _attempt(items: list[tuple[RunSpec, Path, dict]], argv: list[str], resume: bool, log) -> None:
-    """One call of the trainer's CLI for these runs (several: vmapped seeds), recorded as an
-    attempt in each run's marker (with its error, if it fails)."""
+def _attempt(items: list[tuple[RunSpec, Path, dict]], argv: list[str] | list[list[str]],
+             resume: bool, log) -> None:
+    """One call of the trainer for these runs, recorded as an attempt in each run's marker (with
+    its error, if it fails). ``argv``: the trainer's CLI flags (``main``: one run, or vmapped
+    seeds through --seeds), or one single-run argv per item (``main_members``: runs that differ
+    in agent.nstep, vmapped; each marker records its run's own argv)."""
     from ac3_jax import train as train_mod
 
-    for sp, run_dir, marker in items:
-        attempt = {"started": _now(), "resume": resume, "argv": argv,
+    per_run = bool(argv) and not isinstance(argv[0], str)
+    argvs = list(argv) if per_run else [argv] * len(items)
+    for (sp, run_dir, marker), own in zip(items, argvs):
+        attempt = {"started": _now(), "resume": resume, "argv": own,
                    "metrics_start_line": _count_lines(run_dir / "metrics.jsonl")}
         if len(items) > 1:
             attempt["vmapped_with"] = [other.folder for other, _, _ in items]
         marker["attempts"].append(attempt)
         _write_marker(run_dir, marker)
     what = ", ".join(sp.folder for sp, _, _ in items) + (" (vmapped)" if len(items) > 1 else "")
-    log(f"[{'resume' if resume else 'train'}] {what}: python -m ac3_jax.train {shlex.join(argv)}")
+    how = ("ac3_jax.train.main_members of the runs " + " | ".join(shlex.join(a) for a in argvs)
+           if per_run else f"python -m ac3_jax.train {shlex.join(argv)}")
+    log(f"[{'resume' if resume else 'train'}] {what}: {how}")
     try:
-        train_mod.main(argv)
+        if per_run:
+            train_mod.main_members(argvs)
+        else:
+            train_mod.main(argv)
     except BaseException as e:
         for _, run_dir, marker in items:
             marker["attempts"][-1]["error"] = f"{type(e).__name__}: {e}"[:2000]
@@ -504,22 +518,30 @@ def run_one(sp: RunSpec, run_dir: Path, force: bool = False, log=print) -> str:
     return "resumed" if resume else "trained"
 
 
+VMAPPED_OVERRIDES = ("agent.nstep",)
+"""Overrides that runs of one vmapped program may differ in (traced: ac3_jax.train.Hyper)."""
+
+
 def group_specs(specs: list[RunSpec]) -> list[list[RunSpec]]:
-    """Runs identical but for the seed (task, label, method, preset, overrides, ablation), in
-    the order of their first run: the groups ``--vmap-seeds`` trains as one program each."""
+    """Runs identical but for the seed and the ``VMAPPED_OVERRIDES`` (task, method, preset,
+    ablation, the other overrides; the label may differ with them), in the order of their first
+    run: the groups ``--vmap-seeds`` trains as one program each."""
     groups: dict[str, list[RunSpec]] = {}
     for sp in specs:
-        key = json.dumps({k: v for k, v in sp.ident().items() if k != "seed"}, sort_keys=True)
-        groups.setdefault(key, []).append(sp)
+        ident = {k: v for k, v in sp.ident().items() if k not in ("seed", "label")}
+        ident["overrides"] = {k: v for k, v in sp.overrides.items() if k not in VMAPPED_OVERRIDES}
+        groups.setdefault(json.dumps(ident, sort_keys=True), []).append(sp)
     return list(groups.values())
 
 
 def run_group(specs: list[RunSpec], grid_dir: Path, force: bool = False, log=print,
               status: dict[str, str] | None = None) -> dict[str, str]:
-    """Train the seeds ``specs`` (one group of ``group_specs``) as one vmapped program: finished
+    """Train the runs ``specs`` (one group of ``group_specs``) as one vmapped program: finished
     runs are skipped; the others train together when they start from the same checkpoint step
-    (or none; a group split by interrupted checkpoints trains as one program per step).
-    Fills and returns ``status`` {run folder: 'skipped' | 'trained' | 'resumed'}."""
+    (or none; a group split by interrupted checkpoints trains as one program per step), through
+    the trainer's ``--seeds`` when they share a label, else its ``main_members`` (variants that
+    differ in agent.nstep). Fills and returns ``status`` {run folder: 'skipped' | 'trained' |
+    'resumed'}."""
     status = {} if status is None else status
     grid_dir = Path(grid_dir)
     if len(specs) == 1:
@@ -541,6 +563,9 @@ def run_group(specs: list[RunSpec], grid_dir: Path, force: bool = False, log=pri
         if len(items) == 1:
             argv = trainer_argv(sp0.preset, sp0.task, sp0.method, sp0.seed, sp0.overrides,
                                 run_dir0, resume)
+        elif len({sp.label for sp, _, _ in items}) > 1:  # one argv per run
+            argv = [trainer_argv(sp.preset, sp.task, sp.method, sp.seed, sp.overrides, d, resume)
+                    for sp, d, _ in items]
         else:
             template = str(grid_dir / f"{sp0.task}-{sp0.label}-s") + "{seed}"
             assert all(template.replace("{seed}", str(sp.seed)) == str(d) for sp, d, _ in items)
@@ -868,9 +893,12 @@ def main(argv: list[str] | None = None) -> dict:
             for group in groups:
                 if len(group) == 1:
                     print(f"--- run {done + 1}/{len(specs)}")
-                else:
+                elif len({sp.label for sp in group}) == 1:
                     print(f"--- runs {done + 1}-{done + len(group)}/{len(specs)}: seeds "
                           f"{[sp.seed for sp in group]} vmapped")
+                else:
+                    print(f"--- runs {done + 1}-{done + len(group)}/{len(specs)}: "
+                          f"{[sp.folder for sp in group]} vmapped")
                 done += len(group)
                 try:
                     run_group(group, grid_dir, args.force, status=status)

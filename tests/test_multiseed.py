@@ -3,7 +3,9 @@ experiments.run --vmap-seeds): seed i of a vmapped run is the run train() makes 
 start state, same counters and evals, losses and final parameters to float rounding), the
 vmapped iteration compiles once, every seed's folder is a single run's (config, metrics,
 summary, a checkpoint that train(resume=True) and the diagnostics read), resume of the
-vmapped run and its refusals, and a vmapped smoke grid.
+vmapped run and its refusals, and a vmapped smoke grid. Runs that differ in agent.nstep
+(train_members, a traced n): the same, through an ablation grid; members that differ in another
+field are refused.
 
 All runs use the smoke preset on probe_countdown with shaping none, as tests/test_experiments.py
 does, and share one persistent compilation cache (tmp), so every program compiles once."""
@@ -21,8 +23,9 @@ import pytest
 
 from ac3_jax.checkpoint import Checkpointer
 from ac3_jax.metrics import read_jsonl
-from ac3_jax.multiseed import seed_configs, stack, train_seeds, unstack
-from ac3_jax.train import Trainer, build_config, build_task, main as train_main, pop_seeds, train
+from ac3_jax.multiseed import check_members, seed_configs, stack, train_members, train_seeds, unstack
+from ac3_jax.train import (Trainer, build_config, build_task, main as train_main, main_members,
+                           pop_seeds, train)
 from experiments import run as xrun
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -311,3 +314,92 @@ def test_run_group_splits_by_checkpoint_step(tmp_path, monkeypatch):
     assert "--seed" in a2 and "--seeds" not in a2 and a2[-1] == "--resume"
     assert a3[a3.index("--run-dir") + 1] == str(grid / "probe_countdown-ac3-s3") and "--resume" not in a3
     assert not (grid / "probe_countdown-ac3-s3" / "run.json").exists()  # started over, as run_one does
+
+
+# ---- runs that differ in agent.nstep (a traced n) -------------------------------------------
+NSTEP_ABLATION = [{"label": "ac3-n2", "overrides": {"agent.nstep": 2}},
+                  {"label": "ac3-n4", "overrides": {"agent.nstep": 4}}]  # smoke: C = 4
+
+
+@pytest.fixture(scope="module")
+def nstep_grid(cache, tmp_path_factory):
+    """An ablation of two variants that differ only in agent.nstep, with --vmap-seeds: one
+    program (main_members → train_members with a traced n)."""
+    out = tmp_path_factory.mktemp("nstep")
+    (out / "ablations").mkdir()
+    (out / "ablations" / "n.json").write_text(json.dumps(NSTEP_ABLATION))
+    argv = ["--ablation", "n", "--name", "g", "--tasks", "probe_countdown", "--seeds", "0",
+            "--preset", "smoke", "--set", "reward.shaping=none", "--out-root", str(out),
+            "--compile-cache", str(cache), "--vmap-seeds"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(xrun, "ABLATION_DIR", out / "ablations")
+        groups = xrun.group_specs(xrun.plan(xrun.build_parser().parse_args(argv))[1])
+        res = xrun.main(argv)
+        again = xrun.main(argv)
+    return out / "g", groups, res, again
+
+
+def test_members_with_different_nstep_match_single_runs(setup, singles, nstep_grid, tmp_path, target):
+    """Run i of a program whose runs differ in n is train() with its own (static) n: same rows,
+    counters and final state to float rounding; one trace, one compile; each folder's config
+    has its own n and its marker the run's own single-run argv."""
+    cfg, mk, demos = setup
+    s_dir, _ = singles
+    grid_dir, groups, res, again = nstep_grid
+    folders = ["probe_countdown-ac3-n2-s0", "probe_countdown-ac3-n4-s0"]
+    assert [[sp.folder for sp in g] for g in groups] == [folders]
+    assert res["status"] == {f: "trained" for f in folders} and not res["failures"]
+    assert again["status"] == {f: "skipped" for f in folders}
+    n4 = dataclasses.replace(cfg, seed=0, run_dir=str(tmp_path / "n4"),
+                             agent=dataclasses.replace(cfg.agent, nstep=4))
+    single = {2: (s_dir / "s0", None), 4: (tmp_path / "n4", train(n4, mk, demos, **QUIET))}
+    for f, n in zip(folders, (2, 4)):
+        run = json.loads((grid_dir / f / "summary.json").read_text())
+        assert (run["env_steps"], run["updates"], run["vmapped_seeds"]) == (32, 16, 2)
+        assert (run["retraces"], run["compiles"]) == (1, 1)
+        assert json.loads((grid_dir / f / "config.json").read_text())["agent"]["nstep"] == n
+        (att,) = xrun.read_marker(grid_dir / f)["attempts"]
+        assert att["vmapped_with"] == folders and "finished" in att
+        argv = att["argv"]
+        assert argv[argv.index("--seed") + 1] == "0" and argv[argv.index("--agent.nstep") + 1] == str(n)
+        assert argv[argv.index("--run-dir") + 1] == str(grid_dir / f) and "--seeds" not in argv
+        ref_dir, ref_sum = single[n]
+        if ref_sum is not None:
+            assert run["success_last3_mean"] == ref_sum["success_last3_mean"]
+        _assert_rows_close(_rows(ref_dir), _rows(grid_dir / f))
+        _assert_leaves_close(_ckpt_leaves(ref_dir, target), _ckpt_leaves(grid_dir / f, target))
+
+
+def test_members_that_differ_in_another_field_are_refused(setup, tmp_path):
+    cfg, mk, demos = setup
+    a = dataclasses.replace(cfg, run_dir=str(tmp_path / "a"))
+    b = dataclasses.replace(cfg, run_dir=str(tmp_path / "b"), seed=3, num_envs=4,
+                            agent=dataclasses.replace(cfg.agent, nstep=4, chunk_len=8))
+    with pytest.raises(ValueError, match=r"differ in num_envs \(\[2, 4\]\); agent.chunk_len \(\[4, 8\]\)$"):
+        train_members([a, b], mk, demos, **QUIET)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    check_members([a, dataclasses.replace(b, num_envs=2, agent=dataclasses.replace(b.agent, chunk_len=4))])
+    with pytest.raises(ValueError, match="share run folders"):
+        check_members([a, dataclasses.replace(a, agent=dataclasses.replace(a.agent, nstep=4))])
+    with pytest.raises(ValueError, match="agent.nstep=8"):  # each run's n is validated
+        train_members([a, dataclasses.replace(b, num_envs=2, agent=dataclasses.replace(cfg.agent, nstep=8))],
+                      mk, demos, **QUIET)
+    with pytest.raises(ValueError, match="reward.shaping"):  # main_members: before any task is built
+        main_members([ARGS + ["--seed", "0", "--run-dir", str(tmp_path / "c")],
+                      ARGS + ["--seed", "0", "--reward.shaping", "constant", "--agent.nstep", "4",
+                              "--run-dir", str(tmp_path / "d")]])
+    with pytest.raises(ValueError, match="--seed, not --seeds"):
+        main_members([ARGS + ["--seeds", "0", "1", "--run-dir", str(tmp_path / "s{seed}")]])
+
+
+def test_nC_ablation_is_two_vmapped_programs():
+    """--vmap-seeds groups the nC ablation's C = 16 variants (and their seeds) into one program;
+    4-4 changes shapes and is the other. Methods and other overrides still split groups."""
+    args = xrun.build_parser().parse_args(["--ablation", "nC", "--seeds", "0", "1", "--vmap-seeds"])
+    groups = xrun.group_specs(xrun.plan(args)[1])
+    assert [[sp.folder for sp in g] for g in groups] == [
+        [f"saucepan_to_hob-ac3-n{n}C16-s{s}" for n in (1, 4, 8, 16) for s in (0, 1)],
+        ["saucepan_to_hob-ac3-n4C4-s0", "saucepan_to_hob-ac3-n4C4-s1"]]
+    args = xrun.build_parser().parse_args(["--ablation", "nC", "--seeds", "0", "--vmap-seeds",
+                                           "--set", "ac3-n8C16:agent.gamma=0.9"])
+    assert [len(g) for g in xrun.group_specs(xrun.plan(args)[1])] == [3, 1, 1]
