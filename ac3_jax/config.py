@@ -36,7 +36,9 @@ class AgentConfig:
     chunk_len: int = 16
     """C: actions per chunk."""
     nstep: int = 4
-    """n: intra-chunk n-step return horizon (1 <= n <= C)."""
+    """n: intra-chunk n-step return horizon (1 <= n <= C). Static in a single run (the reward
+    window's length); runs that differ only in it (and the seed) can share one vmapped program
+    with n traced over a C-step window (ac3_jax.multiseed.train_members)."""
     gamma: float = 0.99
     tau: float = 0.005
     """Soft target update coefficient µ."""
