@@ -28,9 +28,9 @@ sets it when an episode ends in success, which relabels every stored transition 
 
 Sampling
 --------
-A start is drawn from ``valid_starts(storage, max(C, n_max))`` (see its docstring for the exact rule)
-times optional non-negative weights, exactly (cumsum + searchsorted over the flattened ``[T*B]``
-array). Gathered windows never read past the episode's terminal row, never read an overwritten
+A start is drawn from ``valid_starts(storage, max(C, n_max))`` (see its docstring for the exact
+rule) times optional non-negative weights, exactly (cumsum + searchsorted over the flattened
+``[T*B]`` array). Gathered windows never read past the episode's terminal row, never read an overwritten
 row, and frame stacks are gathered by index (frames are stored once).
 
 Everything is pure and jittable. ``batch_size``, ``chunk_len``, ``n_max``, ``frame_stack`` and the
@@ -38,9 +38,10 @@ fractions are static: close over them (``functools.partial``) or mark them stati
 may be a dict (close over it) or a tuple of ``(key, F)`` pairs (hashable, usable as a static arg).
 
 The n-step horizon ``nstep`` (n) is a Python int or a traced int32 scalar. The n-step arrays of a
-``Batch`` have the static length ``n_max`` (default: ``nstep`` when it is an int, else ``chunk_len``)
-and are masked to window steps k < n, so configs that differ only in n (1 <= n <= n_max) can share
-one compiled, vmapped program; with an int n and the default n_max the shapes are n as before.
+``Batch`` have the static length ``n_max`` (default: ``nstep`` when it is an int, else
+``chunk_len``) and are masked to window steps k < n, so configs that differ only in n
+(1 <= n <= n_max) can share one compiled, vmapped program; with an int n and the default n_max
+the shapes are n as before.
 """
 
 from __future__ import annotations

@@ -280,7 +280,8 @@ class Trainer:
         batch = self._sample(ts.online, const, k_s, tables, hyper=hyper)
         actor_batch = None
         if self.cfg.method == "ac3" and self.cfg.agent.actor_batch == "success":
-            actor_batch = self._sample(ts.online, const, k_a, tables, success_only=True, hyper=hyper)
+            actor_batch = self._sample(ts.online, const, k_a, tables, success_only=True,
+                                       hyper=hyper)
         agent, m = self.agent.update(ts.agent, batch, k_u, actor_batch)
         m["batch/valid_frac"] = batch.valid.mean()
         m["batch/success_frac"] = jnp.logical_and(batch.valid, batch.success).mean()

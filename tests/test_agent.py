@@ -200,9 +200,10 @@ def test_padded_window_gives_the_same_target_and_diagnostics():
     @jax.jit
     def run(state, batch, padded, nstep):
         next_a = agent.actor_apply(state.actor, batch.next_obs)
-        y = [losses.critic_target(agent.critic_apply, state.critic_target, next_a, b, key, agent.cfg)
-             for b in (batch, padded)]
-        g = jax.grad(lambda a: agent.critic_apply(state.critic, batch.obs, a).min(0).sum())(batch.actions)
+        y = [losses.critic_target(agent.critic_apply, state.critic_target, next_a, b, key,
+                                  agent.cfg) for b in (batch, padded)]
+        q_sum = lambda a: agent.critic_apply(state.critic, batch.obs, a).min(0).sum()
+        g = jax.grad(q_sum)(batch.actions)
         return y, [agent.q_diagnostics(state, batch, k) for k in (nstep, nstep + C - n)], g
 
     (y, y_pad), (diag, diag_c), g = run(state, batch, padded, jnp.int32(n))

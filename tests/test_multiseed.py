@@ -23,7 +23,8 @@ import pytest
 
 from ac3_jax.checkpoint import Checkpointer
 from ac3_jax.metrics import read_jsonl
-from ac3_jax.multiseed import check_members, seed_configs, stack, train_members, train_seeds, unstack
+from ac3_jax.multiseed import (check_members, seed_configs, stack, train_members, train_seeds,
+                               unstack)
 from ac3_jax.train import (Trainer, build_config, build_task, main as train_main, main_members,
                            pop_seeds, train)
 from experiments import run as xrun
@@ -339,7 +340,8 @@ def nstep_grid(cache, tmp_path_factory):
     return out / "g", groups, res, again
 
 
-def test_members_with_different_nstep_match_single_runs(setup, singles, nstep_grid, tmp_path, target):
+def test_members_with_different_nstep_match_single_runs(setup, singles, nstep_grid, tmp_path,
+                                                        target):
     """Run i of a program whose runs differ in n is train() with its own (static) n: same rows,
     counters and final state to float rounding; one trace, one compile; each folder's config
     has its own n and its marker the run's own single-run argv."""
@@ -361,7 +363,8 @@ def test_members_with_different_nstep_match_single_runs(setup, singles, nstep_gr
         (att,) = xrun.read_marker(grid_dir / f)["attempts"]
         assert att["vmapped_with"] == folders and "finished" in att
         argv = att["argv"]
-        assert argv[argv.index("--seed") + 1] == "0" and argv[argv.index("--agent.nstep") + 1] == str(n)
+        assert argv[argv.index("--seed") + 1] == "0"
+        assert argv[argv.index("--agent.nstep") + 1] == str(n)
         assert argv[argv.index("--run-dir") + 1] == str(grid_dir / f) and "--seeds" not in argv
         ref_dir, ref_sum = single[n]
         if ref_sum is not None:
@@ -375,16 +378,18 @@ def test_members_that_differ_in_another_field_are_refused(setup, tmp_path):
     a = dataclasses.replace(cfg, run_dir=str(tmp_path / "a"))
     b = dataclasses.replace(cfg, run_dir=str(tmp_path / "b"), seed=3, num_envs=4,
                             agent=dataclasses.replace(cfg.agent, nstep=4, chunk_len=8))
-    with pytest.raises(ValueError, match=r"differ in num_envs \(\[2, 4\]\); agent.chunk_len \(\[4, 8\]\)$"):
+    msg = r"differ in num_envs \(\[2, 4\]\); agent.chunk_len \(\[4, 8\]\)$"
+    with pytest.raises(ValueError, match=msg):
         train_members([a, b], mk, demos, **QUIET)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
-    check_members([a, dataclasses.replace(b, num_envs=2, agent=dataclasses.replace(b.agent, chunk_len=4))])
+    ok = dataclasses.replace(b, num_envs=2, agent=dataclasses.replace(b.agent, chunk_len=4))
+    check_members([a, ok])  # seed, run_dir and agent.nstep may differ
     with pytest.raises(ValueError, match="share run folders"):
         check_members([a, dataclasses.replace(a, agent=dataclasses.replace(a.agent, nstep=4))])
     with pytest.raises(ValueError, match="agent.nstep=8"):  # each run's n is validated
-        train_members([a, dataclasses.replace(b, num_envs=2, agent=dataclasses.replace(cfg.agent, nstep=8))],
+        train_members([a, dataclasses.replace(ok, agent=dataclasses.replace(cfg.agent, nstep=8))],
                       mk, demos, **QUIET)
-    with pytest.raises(ValueError, match="reward.shaping"):  # main_members: before any task is built
+    with pytest.raises(ValueError, match="reward.shaping"):  # main_members: before the task
         main_members([ARGS + ["--seed", "0", "--run-dir", str(tmp_path / "c")],
                       ARGS + ["--seed", "0", "--reward.shaping", "constant", "--agent.nstep", "4",
                               "--run-dir", str(tmp_path / "d")]])
