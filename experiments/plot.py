@@ -122,9 +122,12 @@ def plot_grid(grid_dir: Path) -> list[Path]:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best")
         devices = sorted({e["device"] for e in entries if e.get("device")})
+        mixed = any(e["trainer_method"] == "bc" for e in entries) and any(
+            e["trainer_method"] != "bc" for e in entries)
         note = ("mean ± std over seeds; bc (demos only) drawn at its final score"
-                if kind == "steps" else "mean ± std over seeds")
-        fig.suptitle(f"{summary.get('name', grid_dir.name)} — {note} — {', '.join(devices)}",
+                if kind == "steps" and mixed else "mean ± std over seeds")
+        # two lines: a one-panel figure is too narrow for name, card and note on one
+        fig.suptitle(f"{summary.get('name', grid_dir.name)} — {', '.join(devices)}\n{note}",
                      fontsize=9)
         fig.tight_layout()
         path = grid_dir / f"curves_{kind}.png"
