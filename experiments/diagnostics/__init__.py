@@ -1,0 +1,1 @@
+"""Diagnostics of the saucepan_to_hob BC result (see saucepan_bc.md)."""
