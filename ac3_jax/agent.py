@@ -47,6 +47,49 @@ def obs_norm_from_demos(obs: Obs, valid: jax.Array, keys: tuple[str, ...]) -> Ob
 
 
 @struct.dataclass
+class ActionNorm:
+    """Per-dimension affine map between the agent's action space and the env's, both [-1, 1]:
+    ``a_env = clip(mid + half * a_agent, -1, 1)``. The actor's tanh head, the BC and TD losses,
+    exploration and target noise, the replay buffer and the temporal ensemble all work in the
+    agent's space; only ``env.step`` sees ``to_env``. The identity (mid 0, half 1) is the env's
+    own normalisation.
+
+    Why: our arm actions are joint targets normalised over the full joint range, and the
+    scripted demos use 2-10 % of it per dimension, so a BC error that the loss cannot resolve
+    is several cm at the gripper (experiments/diagnostics/saucepan_bc.md). Rescaling by the
+    demos' range, as robobase does for BiGym (CQN-AS), gives the actor the demos' resolution."""
+
+    mid: jax.Array  # f32 [A]
+    half: jax.Array  # f32 [A]
+
+    def to_env(self, a: jax.Array) -> jax.Array:
+        return jnp.clip(self.mid + self.half * a, -1.0, 1.0)
+
+    def to_agent(self, a: jax.Array) -> jax.Array:
+        return (a - self.mid) / self.half
+
+    @classmethod
+    def identity(cls, action_size: int) -> "ActionNorm":
+        return cls(mid=jnp.zeros((action_size,), jnp.float32),
+                   half=jnp.ones((action_size,), jnp.float32))
+
+
+def action_norm_from_demos(actions: jax.Array, valid: jax.Array, margin: float,
+                           min_half: float = 1e-2) -> ActionNorm:
+    """actions: f32 [M, A] env-space demo actions, valid: bool [M]. Each dimension's demo
+    [min, max] widened by ``margin`` of its span (half of it on each side), cut to the env's
+    [-1, 1], maps to the agent's [-1, 1]; ``half`` is floored at ``min_half`` so that a dimension
+    the demos never move stays reachable (and the map invertible)."""
+    a = jnp.asarray(actions, jnp.float32)
+    v = jnp.asarray(valid, bool)[:, None]
+    lo = jnp.where(v, a, jnp.inf).min(0)
+    hi = jnp.where(v, a, -jnp.inf).max(0)
+    pad = 0.5 * margin * (hi - lo)
+    lo, hi = jnp.maximum(lo - pad, -1.0), jnp.minimum(hi + pad, 1.0)
+    return ActionNorm(mid=0.5 * (hi + lo), half=jnp.maximum(0.5 * (hi - lo), min_half))
+
+
+@struct.dataclass
 class AgentState:
     actor: Any
     critic: Any

@@ -126,6 +126,11 @@ class TrainConfig:
     execution: Literal["ensemble", "open_loop"] = "ensemble"
     """Temporal ensembling (ACT) every step, or each chunk executed open-loop for C steps."""
     ensemble_weight: float = 0.01
+    action_norm: Literal["demo_minmax", "env"] = "demo_minmax"
+    """The agent's action space: "demo_minmax" maps each dimension's demo [min, max] (widened by
+    action_norm_margin) to [-1, 1] (``agent.ActionNorm``); "env": the env's own [-1, 1]."""
+    action_norm_margin: float = 0.1
+    """Widening of the demo range for action_norm='demo_minmax', as a fraction of its span."""
     merged_batch: bool = False
     """Draw half of each batch from successful episodes (demos and online)."""
     demo_fraction: float = -1.0
@@ -215,6 +220,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(cfg.frame_stack >= 1, f"frame_stack={cfg.frame_stack} must be >= 1")
     need(cfg.augment_pad >= 0, f"augment_pad={cfg.augment_pad} must be >= 0")
     need(cfg.image_size >= 8, f"image_size={cfg.image_size} must be >= 8")
+    need(cfg.action_norm in ("demo_minmax", "env"), f"action_norm={cfg.action_norm!r}; allowed: 'demo_minmax', 'env'")
+    need(cfg.action_norm_margin >= 0, f"action_norm_margin={cfg.action_norm_margin} must be >= 0")
     need(cfg.ensemble_weight >= 0, f"ensemble_weight={cfg.ensemble_weight} must be >= 0")
     need(cfg.demo_fraction <= 1.0, f"demo_fraction={cfg.demo_fraction} must be <= 1 (< 0 for uniform)")
     rows = cfg.buffer_size // cfg.num_envs

@@ -1,5 +1,6 @@
 """Vectorised evaluation: N episodes in parallel, deterministic actor (no exploration noise), the
-same chunk execution as training (temporal ensemble or open loop), task reward only.
+same chunk execution as training (temporal ensemble or open loop), task reward only. The
+ensemble works in the agent's action space; the action norm maps its output to the env's.
 
 Each env runs until its first episode ends; the rollout is one ``lax.scan`` of max_steps + 1
 steps inside one jit. Returns success rate, mean episode length and mean return.
@@ -23,7 +24,8 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
     n = benv.num_envs
     horizon = benv.env.max_episode_steps
 
-    def run(actor_params, obs_norm, key):
+    def run(actor_params, obs_norm, key, act_norm=None):
+        """``act_norm``: an ``agent.ActionNorm`` applied before env.step (None: identity)."""
         state = benv.reset(key)
         ens = ensemble.init(n, chunk_len, benv.env.action_size)
         finished = jnp.zeros((n,), bool)
@@ -42,7 +44,7 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
             ens = ensemble.reset(ens, state.step == 0)
             ens, action = ensemble.act(ens, chunk, execution, ensemble_weight)
             out = (state.data, finished) if record else None  # the state this step acts from
-            state, ep = benv.step(state, action)
+            state, ep = benv.step(state, action if act_norm is None else act_norm.to_env(action))
             first = jnp.logical_and(ep.done, ~finished)
             success = jnp.where(first, ep.success, success)
             length = jnp.where(first, ep.length, length)

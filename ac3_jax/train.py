@@ -27,7 +27,8 @@ import numpy as np
 from flax import struct
 
 from ac3_jax import augment, ensemble, framestack, goal, replay, targets
-from ac3_jax.agent import Agent, AgentState, ObsNorm, obs_norm_from_demos
+from ac3_jax.agent import (Agent, AgentState, ActionNorm, ObsNorm, action_norm_from_demos,
+                           obs_norm_from_demos)
 from ac3_jax.checkpoint import Checkpointer
 from ac3_jax.config import TrainConfig, to_dict, validate
 from ac3_jax.evaluate import make_evaluator
@@ -51,8 +52,9 @@ class DemoArrays:
 class Constants:
     """Computed once at the start from the demos and the seed; saved with every checkpoint."""
 
-    demos: replay.Storage
+    demos: replay.Storage  # actions in the agent's space (act_norm.to_agent of the demos')
     obs_norm: ObsNorm
+    act_norm: ActionNorm
     goal_params: Any
     goal_bank: jax.Array  # f32 [M, goal_dim]
 
@@ -127,12 +129,21 @@ class Trainer:
         cfg = self.cfg
         k_agent, k_goal, k_env, k_train, k_gnet = jax.random.split(key, 5)
         d = self.demos
+        lengths = np.asarray(d.lengths)
+        # The agent's action space (the demos' range, or the env's) from the demo actions.
+        act = jnp.asarray(d.actions, jnp.float32)
+        act_valid = np.arange(act.shape[1])[None, :] < lengths[:, None]
+        if cfg.action_norm == "demo_minmax":
+            act_norm = action_norm_from_demos(act.reshape(-1, act.shape[-1]),
+                                              jnp.asarray(act_valid.reshape(-1)),
+                                              cfg.action_norm_margin)
+        else:
+            act_norm = ActionNorm.identity(act.shape[-1])
         demo_store = replay.from_demos(
-            d.obs, d.actions, d.rewards, jnp.asarray(d.lengths, jnp.int32),
+            d.obs, act_norm.to_agent(act), d.rewards, jnp.asarray(d.lengths, jnp.int32),
             jnp.asarray(d.terminated, bool),
         )
         # Observation normalisation from the demo states (valid rows only).
-        lengths = np.asarray(d.lengths)
         T = next(iter(d.obs.values())).shape[1]
         valid = (np.arange(T)[None, :] <= lengths[:, None]).reshape(-1)
         flat = {k: jnp.asarray(v).reshape((-1,) + v.shape[2:]) for k, v in d.obs.items()}
@@ -155,7 +166,8 @@ class Trainer:
                                     {k: jnp.asarray(v) for k, v in d.obs.items()}, lengths, obs_norm)
         else:
             bank = jnp.zeros((1, cfg.network.goal_dim), jnp.float32)
-        const = Constants(demos=demo_store, obs_norm=obs_norm, goal_params=goal_params, goal_bank=bank)
+        const = Constants(demos=demo_store, obs_norm=obs_norm, act_norm=act_norm,
+                          goal_params=goal_params, goal_bank=bank)
 
         online = replay.init_storage(self.obs_spec, self.env.action_size, self.rows, cfg.num_envs)
         env_state = jax.jit(self.benv.reset)(k_env)  # eager MJX reset would dispatch op by op
@@ -206,7 +218,7 @@ class Trainer:
         else:
             dist = jnp.zeros((B,), jnp.float32)
             intrinsic = jnp.zeros((B,), jnp.float32)
-        new_es, ep = self.benv.step(es, action)
+        new_es, ep = self.benv.step(es, const.act_norm.to_env(action))  # replay keeps `action`
         last = es.done
         row = replay.Row(
             obs=obs, action=action, reward=new_es.reward, intrinsic=intrinsic,
@@ -327,7 +339,7 @@ class Trainer:
         return self._iteration._cache_size()
 
     def evaluate(self, ts: TrainState, const: Constants, key: jax.Array) -> dict:
-        return self.evaluator(ts.agent.actor, const.obs_norm, key)
+        return self.evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm)
 
     # ---- several seeds on a leading axis (ac3_jax.multiseed) ---------------------------------
     def _vmapped_impl(self, ts: TrainState, const: Constants, hyper: Hyper | None = None):
@@ -352,7 +364,7 @@ class Trainer:
         """``evaluate`` of S stacked seeds, ``keys`` [S, 2]; metrics [S]."""
         if self._vmapped_eval is None:
             self._vmapped_eval = jax.jit(jax.vmap(self.evaluator))
-        return self._vmapped_eval(ts.agent.actor, const.obs_norm, keys)
+        return self._vmapped_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm)
 
     def record(self, ts: TrainState, const: Constants, key: jax.Array, make_batch_env) -> dict:
         """Evaluation episodes with their per-step env data (for videos); built on first use."""
@@ -363,7 +375,7 @@ class Trainer:
                 cfg.ensemble_weight, cfg.agent.chunk_len, cfg.frame_stack if self.pixels else 0,
                 record=True,
             )
-        return self._recorder(ts.agent.actor, const.obs_norm, key)
+        return self._recorder(ts.agent.actor, const.obs_norm, key, const.act_norm)
 
 
 # ---- the host loop -------------------------------------------------------------------------

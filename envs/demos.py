@@ -4,7 +4,8 @@ A :class:`Demo` holds one successful episode of L control steps: ``obs`` (the ob
 array [L+1, ...]: the reset observation, then one per step, the terminal one last),
 ``actions`` f32[L, 16], ``rewards`` f32[L], ``success``, the integer ``seed`` that regenerates it
 (``jax.random.key(seed)`` -> ``envs.experts.common.rollout``), the task name, the format version
-and the generating config (JSON).
+and the generating config (JSON; ``expert_options`` as passed, ``expert_resolved_options`` with
+the expert's defaults filled in, e.g. the saucepan expert's ``hand``).
 
 File format (``.npz``, no pickles), version :data:`FORMAT_VERSION`:
   format_version int, task str, config str (JSON), lengths int32[N], seeds int64[N],
@@ -103,13 +104,15 @@ def generate(
     batch = max(1, min(batch, max_attempts))
     env_opts = json.dumps(env_options or {}, sort_keys=True)
     exp_opts = json.dumps(expert_options or {}, sort_keys=True)
-    env, _, fn = _rollout_fn(task, env_opts, exp_opts, num_steps)
+    env, expert, fn = _rollout_fn(task, env_opts, exp_opts, num_steps)
     config = json.dumps(
         {
             "task": task,
             "env": env.config,
             "env_options": json.loads(env_opts),
             "expert_options": json.loads(exp_opts),
+            # the options the expert actually ran with (defaults filled in), if it reports them
+            "expert_resolved_options": getattr(expert, "options", None),
             "num_steps": num_steps or env.max_episode_steps,
             "base_seed": seed,
             "max_attempts": max_attempts,

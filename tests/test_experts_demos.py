@@ -70,19 +70,42 @@ def test_saucepan_expert_succeeds(pan_demos):
         priv = d.obs["privileged"]
         assert priv[-1, 27] == 1.0 and priv[-1, 28] == 0.0 and priv[-1, 29] == 0.0  # on hob, released
         assert np.any(priv[:, 28] + priv[:, 29] > 0)  # was held at some point
+        # the default expert grasps with the right hand, and the config says so
+        assert d.actions[:, 14].max() < 0 < d.actions[:, 15].max()  # left grip never closes
+        assert np.all(priv[:, 28] == 0.0)  # the left hand never holds
+        assert json.loads(d.config)["expert_resolved_options"]["hand"] == "right"
 
 
 def test_saucepan_expert_varies_per_seed():
+    """Default: always the right hand (the hand is unobservable, so a coin flip makes the demos
+    bimodal: experiments/diagnostics/saucepan_bc.md); hand="random" keeps the coin flip. The
+    rest of the plan varies per seed either way."""
     env = envs.make("saucepan_to_hob")
-    ex = make_expert(env)
     keys = jax.random.split(jax.random.key(0), 16)
     s0 = jax.jit(env.reset)(jax.random.key(0))
-    plans = jax.jit(jax.vmap(lambda k: ex.init(k, s0)))(keys)
-    sides = np.asarray(plans["side"])
+
+    def plans_of(ex):
+        return jax.jit(jax.vmap(lambda k: ex.init(k, s0)))(keys)
+
+    default = make_expert(env)
+    assert default.hand == "right" and default.options["hand"] == "right"
+    p_def = plans_of(default)
+    np.testing.assert_array_equal(np.asarray(p_def["side"]), 1)  # right hand on every key
+    assert np.unique(np.round(np.asarray(p_def["times"][:, -1]), 3)).size == 16
+    bases = np.asarray(p_def["bases"][:, 1])  # grasp pose varies per seed
+    assert np.unique(np.round(bases, 4), axis=0).shape[0] == 16
+
+    p_rand = plans_of(make_expert(env, hand="random"))
+    sides = np.asarray(p_rand["side"])
     assert 0 < sides.sum() < 16  # both hands get used
-    assert np.unique(np.round(np.asarray(plans["times"][:, -1]), 3)).size == 16
-    with pytest.raises(ValueError, match="hand"):
-        make_expert(env, hand="middle")
+    assert np.unique(np.round(np.asarray(p_rand["times"][:, -1]), 3)).size == 16
+    # the hand draw does not change the timing draws
+    np.testing.assert_allclose(np.asarray(p_rand["times"]), np.asarray(p_def["times"]))
+
+    np.testing.assert_array_equal(np.asarray(plans_of(make_expert(env, hand="left"))["side"]), 0)
+    for bad in ("middle", None):
+        with pytest.raises(ValueError, match=r"hand must be one of \['left', 'right', 'random'\]"):
+            make_expert(env, hand=bad)
 
 
 def test_reach_demo_replays(reach_demos):

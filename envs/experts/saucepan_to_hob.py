@@ -12,10 +12,16 @@ Plan (from the reset state's privileged observation: pan pose):
 The arm's TCP targets are held in the base frame; each step they are mapped to the world with
 the planned base pose and solved with damped least-squares IK (position + jaw orientation).
 
-Per-seed variation: which hand grasps, where along the handle, the base yaw's share of the
-handle's yaw offset (the arm's shoulder yaw takes the rest), the TCP offset in the base frame,
-the lift height, how far the pan is pulled out, the spot on the hob, the overall speed and the
-idle arm's posture.
+Hand: the right one by default (``hand="right"``). ``hand="random"`` keeps the old per-seed coin
+flip, but that choice is invisible in the observation (every reset starts from the same robot
+pose) and moves the base's grasp pose by ~0.4 m in y, so 10 mixed-hand demos are bimodal in a way
+a unimodal policy (BC / AC3's actor) cannot resolve: it halved BC's grasp rate
+(experiments/diagnostics/saucepan_bc.md, section 2 and cause 3).
+
+Per-seed variation: which hand grasps (only with ``hand="random"``), where along the handle,
+the base yaw's share of the handle's yaw offset (the arm's shoulder yaw takes the rest), the TCP
+offset in the base frame, the lift height, how far the pan is pulled out, the spot on the hob,
+the overall speed and the idle arm's posture.
 """
 
 from __future__ import annotations
@@ -42,18 +48,27 @@ PHASES = (
     ("release", 8),
     ("retract", 14),
 )
+HANDS = ("left", "right", "random")
 ZERO_TCP = np.array([robot.FOREARM + robot.TCP_X, robot.SHOULDER_Y, robot.SHOULDER_Z - robot.UPPER_ARM])
 
 
 class SaucepanToHobExpert:
-    def __init__(self, env: task.SaucepanToHob, ik_iters: int = 6, hand: str | None = None):
-        """``hand``: "left" / "right" to force a hand, None (default) to pick one per seed."""
-        if hand not in (None, *robot.SIDES):
-            raise ValueError(f"hand must be one of {[None, *robot.SIDES]}, got {hand!r}")
+    def __init__(self, env: task.SaucepanToHob, ik_iters: int = 6, hand: str = "right"):
+        """``hand``: "right" (default) or "left" to always grasp with that hand, "random" for a
+        per-seed coin flip. Not "random" by default: the hand is unobservable from the reset
+        observation, so mixed-hand demos poison a unimodal policy trained on 10 of them
+        (experiments/diagnostics/saucepan_bc.md)."""
+        if not isinstance(hand, str) or hand not in HANDS:
+            raise ValueError(f"hand must be one of {list(HANDS)}, got {hand!r}")
         self.env = env
         self.ik = [robot.ArmIK.from_model(env.mj_model, s, site="tcp") for s in robot.SIDES]
         self.ik_iters = ik_iters
         self.hand = hand
+
+    @property
+    def options(self) -> dict:
+        """The resolved constructor options (defaults filled in), recorded in demo configs."""
+        return {"hand": self.hand, "ik_iters": self.ik_iters}
 
     def init(self, key: jax.Array, state):
         ks = list(jax.random.split(key, 16))
@@ -66,7 +81,7 @@ class SaucepanToHobExpert:
         a = -hdir  # approach direction of the fingers (toward the pan's axis)
         psi = jnp.arctan2(a[1], a[0])
 
-        if self.hand is None:
+        if self.hand == "random":
             side = jax.random.bernoulli(ks[0]).astype(jnp.int32)  # 0 left, 1 right
         else:
             side = jnp.int32(robot.SIDES.index(self.hand))

@@ -98,10 +98,11 @@ def main(argv=None):
     ap.add_argument("--std-floor", type=float, default=0.0,
                     help="> 0: override the obs-normalisation std floor (the trainer's is 1e-2), i.e. "
                          "std = max(demo std, floor), before training (diagnostic only)")
-    ap.add_argument("--action-norm", choices=("env", "demo_minmax"), default="env",
+    ap.add_argument("--action-norm", choices=("env", "demo_minmax", "trainer"), default="env",
                     help="demo_minmax: train on actions mapped affinely from each dim's demo [min, max] "
                          "(widened by 10%%) to [-1, 1], and map the executed action back for the env "
-                         "(diagnostic only; 'env': the project's normalisation)")
+                         "(diagnostic only; 'env': the env's own normalisation; 'trainer': the "
+                         "trainer's action_norm='demo_minmax', i.e. the project's default since 2026-12-15)")
     ap.add_argument("--out", default="")
     ap.add_argument("--save-npz", default="", help="also save the rollouts (train resets) and demo fit to this .npz")
     args = ap.parse_args(argv)
@@ -125,7 +126,8 @@ def main(argv=None):
     base = load_preset("cpu")
     H = args.hidden
     cfg = dataclasses.replace(
-        base, method="bc", num_envs=1, updates_per_iter=256, total_env_steps=args.updates, seed=args.seed,
+        base, method="bc", num_envs=1,
+        action_norm="demo_minmax" if args.action_norm == "trainer" else "env",  # else: own map below updates_per_iter=256, total_env_steps=args.updates, seed=args.seed,
         progress=False, eval_episodes=1,
         network=dataclasses.replace(base.network, hidden=H, gru=H, feature_dim=H),
         agent=dataclasses.replace(base.agent, batch_size=args.batch, chunk_len=args.chunk, nstep=min(4, args.chunk)),
@@ -135,6 +137,10 @@ def main(argv=None):
     if args.std_floor > 0:
         on = const.obs_norm
         const = const.replace(obs_norm=on.replace(std={k: jnp.maximum(v, args.std_floor) for k, v in on.std.items()}))
+    if args.action_norm == "trainer":  # the trainer's map replaces this script's identity
+        mid, half = np.asarray(const.act_norm.mid), np.asarray(const.act_norm.half)
+        for d in demos:  # the fit check below compares in the training space
+            d.actions = ((d.actions - mid) / half).astype(np.float32)
     t0 = time.time()
     losses = []
     for it in range(max(1, args.updates // cfg.updates_per_iter)):
