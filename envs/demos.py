@@ -284,7 +284,18 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="keep going if fewer than --num-demos succeed within --max-attempts (prints the rate)",
     )
+    p.add_argument(
+        "--expert-options",
+        default="{}",
+        help='JSON dict for the expert, e.g. \'{"hand": "random"}\' or \'{"human": {}}\' (human-like preset)',
+    )
     args = p.parse_args(argv)
+    try:
+        expert_options = json.loads(args.expert_options)
+    except json.JSONDecodeError as e:
+        p.error(f"--expert-options is not valid JSON ({e}); expected a dict such as '{{\"hand\": \"right\"}}'")
+    if not isinstance(expert_options, dict):
+        p.error(f"--expert-options must be a JSON dict, got {args.expert_options!r}")
     t0 = time.time()
     demos = generate(
         args.task,
@@ -293,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         max_attempts=args.max_attempts,
         batch_size=args.batch_size,
         allow_fewer=args.allow_fewer,
+        expert_options=expert_options,
         verbose=True,
     )
     if not demos:

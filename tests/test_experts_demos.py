@@ -189,3 +189,19 @@ def test_cli(tmp_path, reach_demos):
     assert rc == 0 and os.path.exists(out)
     back = demos_mod.load(out, task="reach_target_dual")
     np.testing.assert_array_equal(back[0].actions, reach_demos[0][0].actions)  # deterministic
+
+
+def test_cli_expert_options(tmp_path):
+    """--expert-options reaches the expert and the file's config; bad JSON is refused."""
+    out = str(tmp_path / "reach_h.npz")
+    human = {"speed": [0.5, 0.5], "pause_prob": 0.0, "jitter": 0.0}
+    rc = demos_mod.main(["--task", "reach_target_dual", "--num-demos", "1", "--max-attempts", "4",
+                         "--out", out, "--expert-options", json.dumps({"human": human})])
+    assert rc == 0
+    d = demos_mod.load(out, task="reach_target_dual")[0]
+    cfg = json.loads(d.config)
+    assert cfg["expert_options"] == {"human": human}
+    assert cfg["expert_resolved_options"]["human"]["speed"] in ([0.5, 0.5], (0.5, 0.5))
+    for bad in ("{not json", "[1, 2]"):
+        with pytest.raises(SystemExit):
+            demos_mod.main(["--task", "reach_target_dual", "--out", out, "--expert-options", bad])
