@@ -24,8 +24,8 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
     n = benv.num_envs
     horizon = benv.env.max_episode_steps
 
-    def run(actor_params, obs_norm, key, act_norm=None):
-        """``act_norm``: an ``agent.ActionNorm`` applied before env.step (None: identity)."""
+    def run(actor_params, obs_norm, key, act_norm):
+        """``act_norm``: the ``agent.ActionNorm`` that maps the agent's actions to the env's."""
         state = benv.reset(key)
         ens = ensemble.init(n, chunk_len, benv.env.action_size)
         finished = jnp.zeros((n,), bool)
@@ -44,7 +44,7 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
             ens = ensemble.reset(ens, state.step == 0)
             ens, action = ensemble.act(ens, chunk, execution, ensemble_weight)
             out = (state.data, finished) if record else None  # the state this step acts from
-            state, ep = benv.step(state, action if act_norm is None else act_norm.to_env(action))
+            state, ep = benv.step(state, act_norm.to_env(action))
             first = jnp.logical_and(ep.done, ~finished)
             success = jnp.where(first, ep.success, success)
             length = jnp.where(first, ep.length, length)

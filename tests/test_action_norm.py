@@ -121,7 +121,7 @@ def test_evaluator_maps_actions_before_env_step():
     key = jax.random.PRNGKey(0)
     an = ActionNorm(mid=jnp.array([0.5, 0.0]), half=jnp.array([0.1, 1.0]))
     on = ObsNorm(mean={}, std={})  # no normalisation
-    assert float(ev(None, on, key)["eval/success_rate"]) == 0.0  # agent 0 = env 0
+    assert float(ev(None, on, key, ActionNorm.identity(2))["eval/success_rate"]) == 0.0  # agent 0 = env 0
     assert float(ev(None, on, key, an)["eval/success_rate"]) == 1.0  # agent 0 = env 0.5
 
 

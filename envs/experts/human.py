@@ -155,15 +155,15 @@ class HumanLike:
         return {
             "inner": inner,
             "speed": speed,
-            "moved": jnp.zeros((), jnp.int32),  # steps in which the clock advanced
-            "clock": jnp.zeros((), jnp.float32),  # = speed * moved
+            "moved": jnp.zeros((), jnp.int32),  # steps in which the clock advanced (clock = speed * moved)
             "pause_left": jnp.zeros((), jnp.int32),  # steps the clock still stands still
             "noise": self._noise(k_noise),  # AR(1) state, stationary from the start
             "key": k_run,
         }
 
     def act(self, c: dict[str, Any], state) -> tuple[jax.Array, dict[str, Any]]:
-        seen = jnp.floor(c["clock"]).astype(jnp.asarray(state.step).dtype)
+        clock = c["speed"] * c["moved"].astype(jnp.float32)
+        seen = jnp.floor(clock).astype(jnp.asarray(state.step).dtype)
         action, inner = self.expert.act(c["inner"], state.replace(step=seen))
         action = jnp.clip(action + jnp.where(self._mask, c["noise"], 0.0), -1.0, 1.0)
 
@@ -179,7 +179,6 @@ class HumanLike:
             **c,
             "inner": inner,
             "moved": moved,
-            "clock": c["speed"] * moved.astype(jnp.float32),
             "pause_left": pause_left.astype(jnp.int32),
             "noise": noise,
             "key": key,
