@@ -17,13 +17,31 @@ name=$1; train_deadline=$2; diag_deadline=$3; shift 4
 export PYTHONUNBUFFERED=1 MPLBACKEND=Agg
 grid=experiments/results/$name
 mkdir -p "$OUT" "$grid"
-pack() { tar czf "$OUT/$name.tgz" --exclude=checkpoints -C experiments/results "$name"; ls -la "$OUT"; }
+# XLA's persistent compilation cache (experiments.run's default --compile-cache): seeded from
+# AC3_CACHE_SEED (a jaxcache.tgz an earlier call returned, carried along) and returned as
+# $OUT/jaxcache.tgz when under 15 MiB, so a later call on the same kind of card with the same
+# code and shapes skips its compiles. JAX's cache keys include the cache directory's path, so
+# an entry only hits when extracted into the path that made it (the default under /root on
+# the device; checked on CPU: same path 50 -> 10 s for a smoke grid, another path 0 hits).
+cache=${AC3_CACHE_DIR:-$HOME/.cache/ac3-jax/jax}
+mkdir -p "$cache"
+if [ -n "${AC3_CACHE_SEED:-}" ] && [ -f "$AC3_CACHE_SEED" ]; then
+  tar xzf "$AC3_CACHE_SEED" -C "$cache" && echo "compile cache seeded: $(ls "$cache" | wc -l) entries"
+fi
+pack() {
+  tar czf "$OUT/$name.tgz" --exclude=checkpoints -C experiments/results "$name"
+  tar czf "$OUT/jaxcache.tgz" -C "$cache" . 2>/dev/null
+  if [ "$(stat -c %s "$OUT/jaxcache.tgz" 2>/dev/null || echo 0)" -gt 15728640 ]; then
+    echo "compile cache too large to return: $(du -sh "$cache" | cut -f1)"; rm -f "$OUT/jaxcache.tgz"
+  fi
+  ls -la "$OUT"
+}
 trap pack EXIT
 
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 20 > "$grid/nvidia_smi.csv" 2>&1 &
 smi=$!
 t0=$(date +%s)
-timeout --kill-after=20 "$train_deadline" python -m experiments.run --name "$name" "$@" > "$grid/grid.log" 2>&1
+timeout --kill-after=20 "$train_deadline" python -m experiments.run --name "$name" --compile-cache "$cache" "$@" > "$grid/grid.log" 2>&1
 echo "grid exit $? after $(( $(date +%s) - t0 )) s" | tee -a "$grid/grid.log"
 kill $smi 2>/dev/null
 
