@@ -1,0 +1,60 @@
+"""experiments/device/run_grid.sh, the one-call-per-grid wrapper of the GPU machine: it packs
+the grid (without checkpoints) and XLA's compile cache into $OUT, and a later call seeded with
+that cache compiles nothing new. Run on a copy of the code (the script writes under
+experiments/results/ of its working directory), smoke preset, CPU."""
+
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _copy_code(dst: Path) -> Path:
+    ignore = shutil.ignore_patterns("results", "__pycache__", "*.pyc", ".ipynb_checkpoints")
+    for d in ("ac3_jax", "envs", "experiments"):
+        shutil.copytree(ROOT / d, dst / d, ignore=ignore)
+    return dst
+
+
+def _run_grid(code: Path, name: str, out: Path, cache: Path, seed: Path | None = None):
+    env = dict(os.environ, OUT=str(out), AC3_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu",
+               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    env.pop("AC3_CACHE_SEED", None)
+    if seed is not None:
+        env["AC3_CACHE_SEED"] = str(seed)
+    cmd = ["bash", "experiments/device/run_grid.sh", name, "300", "60", "--",
+           "--tasks", "probe_countdown", "--methods", "ac3", "--preset", "smoke", "--seeds", "0"]
+    return subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("timeout") is None,
+                    reason="needs bash and coreutils timeout")
+def test_run_grid_packs_grid_and_reuses_compile_cache(tmp_path):
+    code = _copy_code(tmp_path / "code")
+    cache = tmp_path / "cache"  # the same path both times: JAX's cache keys include it
+
+    out1 = tmp_path / "out1"
+    r = _run_grid(code, "g1", out1, cache)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert sorted(p.name for p in out1.iterdir()) == ["g1.tgz", "jaxcache.tgz"]
+    with tarfile.open(out1 / "g1.tgz") as t:
+        names = t.getnames()
+    assert "g1/summary.json" in names and "g1/probe_countdown-ac3-s0/eval.csv" in names
+    assert not any("/checkpoints" in n for n in names)  # the training state stays behind
+    assert (code / "experiments/results/g1/probe_countdown-ac3-s0/checkpoints").is_dir()
+    entries = {p.name for p in cache.iterdir()}
+    assert any(n.startswith("jit__iteration_impl") for n in entries)
+
+    # A fresh machine: empty cache dir at the same path, seeded from the returned tarball.
+    shutil.rmtree(cache)
+    out2 = tmp_path / "out2"
+    r = _run_grid(code, "g2", out2, cache, seed=out1 / "jaxcache.tgz")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "compile cache seeded" in r.stdout
+    assert {p.name for p in cache.iterdir()} == entries  # every compile hit the cache
