@@ -123,7 +123,7 @@ class Agent:
         self.critic_net = networks.TwinCritic(
             lambda: networks.ChunkCritic(enc(), C, H, net_cfg.gru, dt)
         )
-        self.goal_net = networks.GoalNet(enc(), net_cfg.goal_dim)
+        self.goal_net = networks.GoalNet(enc(), net_cfg.goal_dim, net_cfg.goal_latent == "unit")
 
         def opt(lr):
             parts = [optax.clip_by_global_norm(agent_cfg.max_grad_norm)] if agent_cfg.max_grad_norm > 0 else []

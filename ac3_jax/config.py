@@ -26,6 +26,13 @@ class NetworkConfig:
     """Encoder output width."""
     goal_dim: int = 1024
     """Goal-network latent size (paper: 1024)."""
+    goal_latent: Literal["raw", "unit"] = "unit"
+    """The goal net's output scaled to unit L2 norm ("unit", default), or as is ("raw"). The
+    paper leaves the latent's scale open while fixing m = 0.5 for both the triplet margin and
+    the anchor threshold. With raw 1024-d latents (median squared norm ~360 after the paper's
+    pre-training) no fresh expert state on saucepan_to_hob came within m of the demo bank, so the
+    anchor reward never fired; with unit latents 64 % of fresh expert anchor steps do, and 9 %
+    of a stalled policy's (experiments/diagnostics/anchor_distances.md)."""
     dtype: Literal["float32", "bfloat16"] = "float32"
     """Compute dtype of the networks' matmuls/convolutions. Parameters, optimiser state, the
     GRU's carried state and gates, LayerNorm statistics, losses and targets stay float32."""
@@ -192,6 +199,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
         v = getattr(a, name)
         need(v >= 0, f"agent.{name}={v} must be >= 0")
     need(cfg.network.dtype in ("float32", "bfloat16"), f"network.dtype={cfg.network.dtype!r}; allowed: 'float32', 'bfloat16'")
+    need(cfg.network.goal_latent in ("raw", "unit"),
+         f"network.goal_latent={cfg.network.goal_latent!r}; allowed: 'raw', 'unit'")
     for name in ("hidden", "gru", "feature_dim", "goal_dim"):
         v = getattr(cfg.network, name)
         need(v >= 1, f"network.{name}={v} must be >= 1")

@@ -233,7 +233,11 @@ class GoalNet(nn.Module):
 
     encoder: nn.Module
     goal_dim: int = 1024
+    unit: bool = False  # scale each latent to unit L2 norm (config network.goal_latent="unit")
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
-        return nn.Dense(self.goal_dim, name="out")(self.encoder(obs).astype(jnp.float32))
+        z = nn.Dense(self.goal_dim, name="out")(self.encoder(obs).astype(jnp.float32))
+        if self.unit:
+            z = z * jax.lax.rsqrt(jnp.maximum(jnp.sum(z * z, axis=-1, keepdims=True), 1e-12))
+        return z

@@ -459,6 +459,12 @@ class RunLog:
         for f in ("task", "method", "obs", "num_envs", "seed"):
             if saved.get(f) != getattr(cfg, f):
                 raise ValueError(f"--resume: checkpoint has {f}={saved.get(f)!r}, config has {getattr(cfg, f)!r}")
+        # The goal bank in the checkpoint was encoded with its latent form; checkpoints from
+        # before the field existed used raw latents.
+        g = saved.get("network", {}).get("goal_latent", "raw")
+        if g != cfg.network.goal_latent:
+            raise ValueError(f"--resume: checkpoint has network.goal_latent={g!r}, config has "
+                             f"{cfg.network.goal_latent!r}; pass --network.goal-latent {g} to continue it")
         log(f"resumed from {self.ckpt.directory} at step {self.ckpt.latest_step()}")
         truncate_after(self.run_dir, int(self.ckpt.latest_step()))
         return state

@@ -60,3 +60,18 @@ def test_pixel_encoder_shape():
     assert f.shape == (2, 8)
     # per-camera towers: leading axis 3 on the conv weights
     assert p["views"]["conv0"]["kernel"].shape[0] == 3
+
+
+def test_goal_net_unit_latent_is_raw_latent_normalised():
+    enc = lambda: networks.StateEncoder(16, 16, ("privileged", "proprio"))
+    raw_net = networks.GoalNet(enc(), goal_dim=8)
+    unit_net = networks.GoalNet(enc(), goal_dim=8, unit=True)
+    obs = _obs(4)
+    p = raw_net.init(jax.random.PRNGKey(0), obs)["params"]
+    raw = np.asarray(raw_net.apply({"params": p}, obs), np.float64)
+    unit = np.asarray(unit_net.apply({"params": p}, obs))  # same parameters: the flag adds none
+    assert unit.shape == (4, 8) and unit.dtype == np.float32
+    np.testing.assert_allclose(unit, raw / np.linalg.norm(raw, axis=-1, keepdims=True), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(unit, axis=-1), 1.0, rtol=1e-5)
+    assert not np.allclose(np.linalg.norm(raw, axis=-1), 1.0)  # so the check above is not vacuous
+

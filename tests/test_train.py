@@ -106,6 +106,10 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
     # A fresh (non-resume) run into a folder with checkpoints is refused, nothing overwritten.
     with pytest.raises(ValueError, match="--resume"):
         train(dataclasses.replace(cfg_a, resume=False), mk, demos)
+    # A checkpoint whose goal bank was encoded with another latent form is refused by name.
+    raw = dataclasses.replace(cfg_b, network=dataclasses.replace(cfg_b.network, goal_latent="raw"))
+    with pytest.raises(ValueError, match=r"network\.goal_latent='unit'"):
+        train(raw, mk, demos)
 
 
 def test_corrupt_checkpoint_refused(probe, tmp_path):
@@ -139,6 +143,7 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(buffer_size=64, agent=AgentConfig(batch_size=128, chunk_len=4, nstep=2)), "batch_size"),
         (dict(reward=RewardConfig(shaping="quadratic")), "reward.shaping"),
         (dict(execution="closed"), "execution"),
+        (dict(network=NetworkConfig(goal_latent="cosine")), "network.goal_latent"),
     ],
 )
 def test_bad_config_names_field(change, field):
