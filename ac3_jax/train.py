@@ -423,6 +423,13 @@ def bar_postfix(row: dict, last_eval: dict) -> dict:
     }
 
 
+# Config fields a resumed run must share with its checkpoint (the state's structure is checked
+# separately). network.goal_latent: the saved goal bank was encoded in that form; checkpoints
+# from before the field existed (RESUME_LEGACY) used raw latents.
+RESUME_FIELDS = ("task", "method", "obs", "num_envs", "seed", "network.goal_latent")
+RESUME_LEGACY = {"network.goal_latent": "raw"}
+
+
 class RunLog:
     """One run folder and the host-side bookkeeping behind it: config.json, the checkpoints,
     metrics.jsonl / CSV / TensorBoard (train rows over a logging window: mean, max for the *_max
@@ -456,15 +463,15 @@ class RunLog:
         cfg = self.cfg
         state, meta = self.ckpt.restore(target)
         saved = meta.get("config", {})
-        for f in ("task", "method", "obs", "num_envs", "seed"):
-            if saved.get(f) != getattr(cfg, f):
-                raise ValueError(f"--resume: checkpoint has {f}={saved.get(f)!r}, config has {getattr(cfg, f)!r}")
-        # The goal bank in the checkpoint was encoded with its latent form; checkpoints from
-        # before the field existed used raw latents.
-        g = saved.get("network", {}).get("goal_latent", "raw")
-        if g != cfg.network.goal_latent:
-            raise ValueError(f"--resume: checkpoint has network.goal_latent={g!r}, config has "
-                             f"{cfg.network.goal_latent!r}; pass --network.goal-latent {g} to continue it")
+        for f in RESUME_FIELDS:
+            head, _, leaf = f.rpartition(".")
+            s_part, c_part = saved, cfg
+            for part in filter(None, head.split(".")):
+                s_part, c_part = s_part.get(part, {}), getattr(c_part, part)
+            have, want = s_part.get(leaf, RESUME_LEGACY.get(f)), getattr(c_part, leaf)
+            if have != want:
+                raise ValueError(f"--resume: checkpoint has {f}={have!r}, config has {want!r}; "
+                                 f"pass --{f.replace('_', '-')} {have} to continue it")
         log(f"resumed from {self.ckpt.directory} at step {self.ckpt.latest_step()}")
         truncate_after(self.run_dir, int(self.ckpt.latest_step()))
         return state
