@@ -19,10 +19,9 @@ def make_expert(env: Any, human: dict[str, Any] | bool | None = None, **options:
         raise ValueError(f"human must be None, a bool or a dict of human-like options, got {human!r}")
     if human is None or human is False:
         return _make_plain(env, **options)
-    from envs.experts.human import HumanLike, resolve_human_options
+    from envs.experts.human import HumanLike
 
-    resolved = resolve_human_options({} if human is True else human)  # fail before building the expert
-    return HumanLike(_make_plain(env, **options), env, **resolved)
+    return HumanLike(_make_plain(env, **options), env, **({} if human is True else human))
 
 
 def _make_plain(env: Any, **options: Any):

@@ -119,23 +119,12 @@ class HumanLike:
         o = resolve_human_options(options)
         self.expert = expert
         self.env = env
-        self.speed = o["speed"]
-        self.pause_prob = o["pause_prob"]
-        self.pause_len = o["pause_len"]
-        self.jitter = o["jitter"]
-        self.jitter_corr = o["jitter_corr"]
+        self.speed, self.pause_len = o["speed"], o["pause_len"]
+        self.pause_prob, self.jitter, self.jitter_corr = o["pause_prob"], o["jitter"], o["jitter_corr"]
+        # The resolved settings as JSON-friendly values (pairs as lists), for the demo config.
+        self.human_options = {k: list(v) if isinstance(v, tuple) else v for k, v in o.items()}
         self.action_size = int(getattr(env, "action_size", 16))
         self._mask = jnp.arange(self.action_size) < min(NUM_CONTINUOUS, self.action_size)
-
-    @property
-    def human_options(self) -> dict[str, Any]:
-        return {
-            "speed": list(self.speed),
-            "pause_prob": self.pause_prob,
-            "pause_len": list(self.pause_len),
-            "jitter": self.jitter,
-            "jitter_corr": self.jitter_corr,
-        }
 
     @property
     def options(self) -> dict[str, Any]:
