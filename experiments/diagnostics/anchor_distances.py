@@ -17,7 +17,6 @@ steps (t mod K == 0) that the reward uses.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
