@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from datetime import datetime, timezone
@@ -105,7 +106,8 @@ def main():
     small = dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16)) if args.small else {}
     results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
                "jax": jax.__version__, "date": datetime.now(timezone.utc).isoformat(),
-               "command": " ".join(sys.argv), "task": args.task, "preset": args.preset,
+               "command": " ".join(sys.argv), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+               "task": args.task, "preset": args.preset,
                "update_only": [], "iteration": None}
     variants = []
     for v in args.variants:
