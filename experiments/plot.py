@@ -17,6 +17,15 @@ env-steps figure it is drawn as a dashed horizontal line at its score (mean over
 last-3-evaluation mean, the number of the results table) with its ± std band, across the
 panel; only in a panel with no env-step method at all it is drawn against its updates (the x
 label then says so). On the wall-clock figure BC is an ordinary curve against its own time.
+
+Grids run apart (e.g. AC3 in one device call, BC in another) are overlaid with ``--with``:
+
+  python -m experiments.plot experiments/results/pan_ac3 --with experiments/results/pan_bc --x updates
+
+draws every entry of all the grids, each labelled ``method [grid]``, into ``compare_<x>.png`` and
+``compare_wallclock.png`` in the first grid's folder. ``--x updates`` puts every method on its
+gradient updates (an env-step method's evaluation step × its updates per env step), so BC is a
+curve beside AC3 instead of a line; the title lists every card the runs used.
 """
 
 from __future__ import annotations
@@ -66,24 +75,57 @@ def _time_unit(max_s: float) -> tuple[float, str]:
     return 1.0, "s"
 
 
-def plot_grid(grid_dir: Path) -> list[Path]:
+X_AXES = ("steps", "updates")
+
+
+def _updates_per_step(e: dict) -> float:
+    """Gradient updates per evaluation step of an entry: 1 for BC (its steps are updates)."""
+    if e["trainer_method"] == "bc" or not e.get("env_steps_mean"):
+        return 1.0
+    return float(e.get("updates_mean") or 0.0) / float(e["env_steps_mean"])
+
+
+def collect(grid_dirs: list, x_axis: str = "steps") -> tuple[dict, list[str]]:
+    """Entries and curves of one or more grids: ({(task, label): (entry, curves)}, grid names).
+    With several grids each label is ``method [grid folder]``; ``x_axis = "updates"`` scales
+    each curve's steps by its entry's updates per env step (BC: 1)."""
+    if x_axis not in X_AXES:
+        raise ValueError(f"x_axis={x_axis!r}: allowed values are {X_AXES}")
+    grids = [Path(g) for g in grid_dirs]
+    data, names = {}, []
+    for g in grids:
+        s = load_grid(g)
+        names.append(s.get("name", g.name))
+        for e in s["entries"]:
+            label = e["method"] if len(grids) == 1 else f"{e['method']} [{g.name}]"
+            if (e["task"], label) in data:
+                raise ValueError(f"{g}: {e['task']}/{label} given twice")
+            c = entry_curves(g, e)
+            if c is not None and x_axis == "updates":
+                c = {**c, "steps": c["steps"] * _updates_per_step(e)}
+            data[(e["task"], label)] = ({**e, "method": label}, c)
+    return data, names
+
+
+def plot_grid(grid_dir: Path, extra: tuple = (), x_axis: str = "steps") -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     grid_dir = Path(grid_dir)
-    summary = load_grid(grid_dir)
-    entries = summary["entries"]
+    grids = [grid_dir, *[Path(g) for g in extra]]
+    data, names = collect(grids, x_axis)
+    entries = [e for e, _ in data.values()]
     if not entries:
-        raise ValueError(f"{grid_dir}: no finished runs to plot")
+        raise ValueError(f"{', '.join(map(str, grids))}: no finished runs to plot")
     tasks = list(dict.fromkeys(e["task"] for e in entries))
     methods = list(dict.fromkeys(e["method"] for e in entries))
     colors = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
-    data = {(e["task"], e["method"]): (e, entry_curves(grid_dir, e)) for e in entries}
+    title = " + ".join(names)
 
     out = []
-    for kind in ("steps", "wallclock"):
+    for kind in (x_axis, "wallclock"):
         fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 3.8), squeeze=False)
         all_wall = [c["wall"].max() for _, c in data.values() if c is not None]
         scale, unit = _time_unit(max(all_wall) if all_wall else 1.0)
@@ -102,7 +144,7 @@ def plot_grid(grid_dir: Path) -> list[Path]:
                     ax.axhline(m, color=col, ls="--", lw=1.5, label=f"{label}: final score")
                     ax.axhspan(m - s, m + s, color=col, alpha=0.12, lw=0)
                     continue
-                if kind == "steps":
+                if kind in X_AXES:
                     x = c["steps"]
                     bc_vs_updates |= e["trainer_method"] == "bc"
                 else:
@@ -110,7 +152,11 @@ def plot_grid(grid_dir: Path) -> list[Path]:
                 ax.plot(x, c["mean"], color=col, lw=1.8, marker="o", ms=3, label=label)
                 ax.fill_between(x, c["mean"] - c["std"], c["mean"] + c["std"], color=col,
                                 alpha=0.18, lw=0)
-            if kind == "steps":
+            if kind == "updates":
+                ax.set_xlabel("gradient updates")
+                if items:
+                    ax.set_xlim(0, max(c["steps"].max() for _, c in items) * 1.02)
+            elif kind == "steps":
                 ax.set_xlabel("updates (bc: no env steps)" if bc_vs_updates else "env steps")
                 if xmax > 0:
                     ax.set_xlim(0, xmax * 1.02)
@@ -127,10 +173,10 @@ def plot_grid(grid_dir: Path) -> list[Path]:
         note = ("mean ± std over seeds; bc (demos only) drawn at its final score"
                 if kind == "steps" and mixed else "mean ± std over seeds")
         # two lines: a one-panel figure is too narrow for name, card and note on one
-        fig.suptitle(f"{summary.get('name', grid_dir.name)} — {', '.join(devices)}\n{note}",
-                     fontsize=9)
+        head = f"{title} — {', '.join(devices)}" if len(grids) == 1 else f"{title}\n{', '.join(devices)}"
+        fig.suptitle(f"{head}\n{note}", fontsize=9)
         fig.tight_layout()
-        path = grid_dir / f"curves_{kind}.png"
+        path = grid_dir / (f"curves_{kind}.png" if len(grids) == 1 else f"compare_{kind}.png")
         fig.savefig(path, dpi=120)
         plt.close(fig)
         out.append(path)
@@ -142,13 +188,20 @@ def main(argv: list[str] | None = None) -> list[Path]:
     p.add_argument("grid_dir", nargs="?", help="grid folder (or use --name)")
     p.add_argument("--name", help="grid name under --out-root")
     p.add_argument("--out-root", default=str(DEFAULT_OUT_ROOT))
+    p.add_argument("--with", dest="extra", nargs="+", default=[], metavar="GRID_DIR",
+                   help="more grid folders to overlay (writes compare_*.png into the first)")
+    p.add_argument("--x", dest="x_axis", choices=X_AXES, default="steps",
+                   help="x of the first figure: env steps (BC as its final score) or gradient updates")
     args = p.parse_args(argv)
     if not args.grid_dir and not args.name:
         p.error("give a grid folder or --name")
     grid_dir = Path(args.grid_dir) if args.grid_dir else Path(args.out_root) / args.name
     if not grid_dir.is_dir():
         p.error(f"{grid_dir} is not a folder")
-    paths = plot_grid(grid_dir)
+    for g in args.extra:
+        if not Path(g).is_dir():
+            p.error(f"--with: {g} is not a folder")
+    paths = plot_grid(grid_dir, tuple(args.extra), args.x_axis)
     for path in paths:
         print(f"wrote {path}")
     return paths

@@ -22,6 +22,10 @@ own compile (see the compilation cache below).
 Re-running the same command skips every run whose ``summary.json`` exists (``--force`` deletes
 the run folder and trains it again); a run folder with checkpoints but no summary (interrupted)
 is continued with the trainer's ``--resume``; a folder with neither is cleared and started over.
+``--extend`` also continues runs that ``max_wall_s`` stopped (their summary says
+``stopped_early``) from their last checkpoint, keeping the old summary as
+``summary.attempt<k>.json``: a run longer than one device call is two calls of the same command
+on a machine that kept the grid folder (``experiments/device/run_grid.sh``, ``AC3_GRID_ROOT``).
 Each run folder gets a marker ``run.json`` (what was asked: preset, method, overrides; attempts,
 where each attempt's rows start in metrics.jsonl). A finished run asked again with another preset
 or other overrides is an error (use another ``--name`` or ``--force``), never silently reused.
@@ -284,6 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", nargs="+", help="only these labels of the ablation")
     p.add_argument("--out-root", default=None, help=f"default {DEFAULT_OUT_ROOT.relative_to(ROOT)}")
     p.add_argument("--force", action="store_true", help="delete and retrain finished runs too")
+    p.add_argument("--extend", action="store_true",
+                   help="continue runs that max_wall_s stopped (summary says stopped_early) from "
+                        "their last checkpoint, e.g. in the next device call; their summary.json "
+                        "is kept as summary.attempt<k>.json")
     p.add_argument("--keep-going", action="store_true",
                    help="after a failed run, go on with the others (exit code 1 at the end)")
     p.add_argument("--summary-only", action="store_true", help="train nothing; rewrite summary.json")
@@ -431,6 +439,40 @@ def check_existing(specs: list[RunSpec], grid_dir: Path) -> None:
                 state = "is finished" if (d / "summary.json").exists() else "holds checkpoints"
                 raise ValueError(f"{d} {state} but {why}. Use another --name, or --force to "
                                  "train it again")
+
+
+def reopen_stopped(specs: list[RunSpec], grid_dir: Path, log=print) -> list[str]:
+    """``--extend``: make each run that ``max_wall_s`` stopped early and that left a checkpoint
+    an interrupted run again (its ``summary.json`` renamed to ``summary.attempt<k>.json``, k =
+    attempts so far), so the grid resumes it. Runs that finished their steps are left finished;
+    a stopped run without a checkpoint cannot be continued and is left as it is (logged).
+    Returns the reopened run folders."""
+    out = []
+    for sp in specs:
+        d = Path(grid_dir) / sp.folder
+        path = d / "summary.json"
+        if not path.exists():
+            continue
+        try:
+            stopped = bool(json.loads(path.read_text()).get("stopped_early"))
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path} is unreadable ({e}); --extend cannot tell whether the run "
+                             "stopped early") from None
+        if not stopped:
+            continue
+        if not _has_checkpoints(d):
+            log(f"[extend] {sp.folder}: stopped early but has no checkpoint; left finished")
+            continue
+        marker = read_marker(d) or {}
+        why = _mismatch(marker, sp)
+        if why:
+            raise ValueError(f"{d} stopped early but {why}; --extend continues a run only with "
+                             "its own settings")
+        k = len(marker.get("attempts", []))
+        path.rename(d / f"summary.attempt{k}.json")
+        log(f"[extend] {sp.folder}: stopped early at step {_latest_checkpoint(d)}; resuming it")
+        out.append(sp.folder)
+    return out
 
 
 def _latest_checkpoint(run_dir: Path) -> int | None:
@@ -867,6 +909,10 @@ def main(argv: list[str] | None = None) -> dict:
     check_specs(specs)
     if not args.force:
         check_existing(specs, grid_dir)
+    if args.extend and not args.summary_only:
+        if args.force:
+            raise ValueError("--extend continues stopped runs and --force deletes them: give one")
+        reopen_stopped(specs, grid_dir)
     grid_dir.mkdir(parents=True, exist_ok=True)
     cache = None if args.no_compile_cache else args.compile_cache
     rel_root = Path(args.out_root) if args.out_root else None  # named in entry commands if given

@@ -1,8 +1,10 @@
 """experiments/device/run_grid.sh, the one-call-per-grid wrapper of the GPU machine: it packs
 the grid (without checkpoints) and XLA's compile cache into $OUT, and a later call seeded with
-that cache compiles nothing new. Run on a copy of the code (the script writes under
+that cache compiles nothing new; with AC3_GRID_ROOT outside the code and --extend, a second
+call continues a run that max_wall_s stopped. Run on a copy of the code (the script writes under
 experiments/results/ of its working directory), smoke preset, CPU."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -22,14 +24,19 @@ def _copy_code(dst: Path) -> Path:
     return dst
 
 
-def _run_grid(code: Path, name: str, out: Path, cache: Path, seed: Path | None = None):
+def _run_grid(code: Path, name: str, out: Path, cache: Path, seed: Path | None = None,
+              extra: tuple = (), grid_root: Path | None = None):
     env = dict(os.environ, OUT=str(out), AC3_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu",
                PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
     env.pop("AC3_CACHE_SEED", None)
+    env.pop("AC3_GRID_ROOT", None)
     if seed is not None:
         env["AC3_CACHE_SEED"] = str(seed)
+    if grid_root is not None:
+        env["AC3_GRID_ROOT"] = str(grid_root)
     cmd = ["bash", "experiments/device/run_grid.sh", name, "300", "60", "--",
-           "--tasks", "probe_countdown", "--methods", "ac3", "--preset", "smoke", "--seeds", "0"]
+           "--tasks", "probe_countdown", "--methods", "ac3", "--preset", "smoke", "--seeds", "0",
+           *extra]
     return subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True, timeout=600)
 
 
@@ -58,3 +65,26 @@ def test_run_grid_packs_grid_and_reuses_compile_cache(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "compile cache seeded" in r.stdout
     assert {p.name for p in cache.iterdir()} == entries  # every compile hit the cache
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("timeout") is None,
+                    reason="needs bash and coreutils timeout")
+def test_run_grid_continues_a_stopped_run_in_a_second_call(tmp_path):
+    """AC3_GRID_ROOT outside the code (which the device replaces on every call) + --extend:
+    the second call resumes the run that max_wall_s stopped, and its tarball holds both
+    attempts' summaries."""
+    code = _copy_code(tmp_path / "code")
+    root, cache = tmp_path / "grids", tmp_path / "cache"
+    stop = ("--set", "reward.shaping=none", "--set", "max_wall_s=0.001")
+    r = _run_grid(code, "long", tmp_path / "o1", cache, extra=stop, grid_root=root)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    run = root / "long" / "probe_countdown-ac3-s0"
+    assert (run / "checkpoints").is_dir() and not (code / "experiments/results/long").exists()
+    steps1 = json.loads((run / "summary.json").read_text())["env_steps"]
+    r = _run_grid(code, "long", tmp_path / "o2", cache, extra=(*stop, "--extend"), grid_root=root)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    with tarfile.open(tmp_path / "o2" / "long.tgz") as t:
+        names = set(t.getnames())
+        summary = json.loads(t.extractfile("long/probe_countdown-ac3-s0/summary.json").read())
+    assert "long/probe_countdown-ac3-s0/summary.attempt1.json" in names
+    assert summary["env_steps"] > steps1

@@ -155,6 +155,66 @@ def test_summary_of_varied_and_resumed_runs(tmp_path):
     assert all(p.stat().st_size > 5000 for p in xplot.plot_grid(g))
 
 
+def test_extend_continues_runs_stopped_by_max_wall(tmp_path, grid):
+    """``--extend``: runs that max_wall_s stopped resume from their checkpoint (the vmapped
+    pair as one program again), the old summary kept as summary.attempt1.json; without the
+    flag they stay finished; runs that completed their steps are never reopened."""
+    argv = ["--name", "ext", "--tasks", "probe_countdown", "--methods", "ac3", "--seeds", "0", "1",
+            "--preset", "smoke", "--set", "reward.shaping=none", "--set", "max_wall_s=0.001",
+            "--vmap-seeds", "--out-root", str(tmp_path)]
+    first = xrun.main(argv)
+    g = tmp_path / "ext"
+    runs = [g / f"probe_countdown-ac3-s{s}" for s in (0, 1)]
+    before = [json.loads((r / "summary.json").read_text()) for r in runs]
+    assert all(b["stopped_early"] and b["env_steps"] < 32 for b in before)
+    assert set(xrun.main(argv)["status"].values()) == {"skipped"}
+    res = xrun.main(argv + ["--extend"])
+    assert res["status"] == {r.name: "resumed" for r in runs}
+    for r, b in zip(runs, before):
+        assert json.loads((r / "summary.attempt1.json").read_text()) == b
+        after = json.loads((r / "summary.json").read_text())
+        assert after["env_steps"] > b["env_steps"] and after["vmapped_seeds"] == 2
+        assert len(xrun.read_marker(r)["attempts"]) == 2
+    (e,) = res["summary"]["entries"]
+    assert e["attempts_per_seed"] == [2, 2]
+    assert e["env_steps_per_seed"] == [json.loads((r / "summary.json").read_text())["env_steps"]
+                                       for r in runs]
+    assert first["summary"]["entries"][0]["attempts_per_seed"] == [1, 1]
+    with pytest.raises(ValueError, match="--extend"):
+        xrun.main(argv + ["--extend", "--force"])
+    # the module grid's runs ran all their steps: --extend leaves them finished
+    grid_dir, grid_argv, _ = grid
+    assert set(xrun.main(grid_argv + ["--extend"])["status"].values()) == {"skipped"}
+
+
+def test_overlay_of_two_grids_on_updates(tmp_path, grid):
+    """``plot --with``: entries of both grids labelled by folder; on ``--x updates`` an env-step
+    method's evaluation steps are scaled by its updates per env step (fake run: 20 of 40),
+    BC's are its updates; a grid given twice and an unknown axis are refused."""
+    g = tmp_path / "fake"
+    _fake_run(g / "t-ac3-s0", 0, [[(0, 0.0, 1.0), (20, 0.2, 2.0), (40, 0.4, 3.0)]], 5.0)
+    (g / "summary.json").write_text(json.dumps(xrun.summarize(g, write=False)))
+    grid_dir = grid[0]
+    data, names = xplot.collect([g, grid_dir], "updates")
+    assert names == ["fake", "g"]
+    assert set(data) == {("t", "ac3 [fake]"), ("probe_countdown", "ac3 [g]"),
+                         ("probe_countdown", "bc [g]")}
+    np.testing.assert_allclose(data[("t", "ac3 [fake]")][1]["steps"], [0, 10, 20])
+    steps, _ = xplot.collect([g, grid_dir], "steps")
+    np.testing.assert_allclose(steps[("t", "ac3 [fake]")][1]["steps"], [0, 20, 40])
+    for label in ("ac3 [g]", "bc [g]"):
+        e, c = data[("probe_countdown", label)]
+        per_step = 1.0 if e["trainer_method"] == "bc" else e["updates_mean"] / e["env_steps_mean"]
+        np.testing.assert_allclose(c["steps"], steps[("probe_countdown", label)][1]["steps"] * per_step)
+    paths = xplot.main([str(g), "--with", str(grid_dir), "--x", "updates"])
+    assert [p.name for p in paths] == ["compare_updates.png", "compare_wallclock.png"]
+    assert all(p.parent == g and p.stat().st_size > 5000 for p in paths)
+    with pytest.raises(ValueError, match="given twice"):
+        xplot.collect([g, g])
+    with pytest.raises(ValueError, match="allowed values"):
+        xplot.collect([g], "time")
+
+
 @pytest.mark.parametrize("name", ["nC", "shaping", "actor_all", "chunk_len"])
 def test_ablation_variants_validate(name):
     raw = json.loads((ROOT / "experiments" / "configs" / "ablations" / f"{name}.json").read_text())

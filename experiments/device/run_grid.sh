@@ -15,7 +15,12 @@ fi
 name=$1; train_deadline=$2; diag_deadline=$3; shift 4
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1 MPLBACKEND=Agg
-grid=experiments/results/$name
+# AC3_GRID_ROOT: where the grid folder lives (default experiments/results). Put it outside the
+# carried .snap/ (e.g. $HOME/grids) to continue runs in the next call on the same warm machine:
+# the carried folder is replaced on every call, $HOME is not. Add --extend to the
+# experiments.run args of that next call so runs stopped by max_wall_s resume.
+root=${AC3_GRID_ROOT:-experiments/results}
+grid=$root/$name
 mkdir -p "$OUT" "$grid"
 # XLA's persistent compilation cache (experiments.run's default --compile-cache): seeded from
 # AC3_CACHE_SEED (a jaxcache.tgz an earlier call returned, carried along) and returned as
@@ -29,7 +34,7 @@ if [ -n "${AC3_CACHE_SEED:-}" ] && [ -f "$AC3_CACHE_SEED" ]; then
   tar xzf "$AC3_CACHE_SEED" -C "$cache" && echo "compile cache seeded: $(ls "$cache" | wc -l) entries"
 fi
 pack() {
-  tar czf "$OUT/$name.tgz" --exclude=checkpoints -C experiments/results "$name"
+  tar czf "$OUT/$name.tgz" --exclude=checkpoints -C "$root" "$name"
   tar czf "$OUT/jaxcache.tgz" -C "$cache" . 2>/dev/null
   if [ "$(stat -c %s "$OUT/jaxcache.tgz" 2>/dev/null || echo 0)" -gt 15728640 ]; then
     echo "compile cache too large to return: $(du -sh "$cache" | cut -f1)"; rm -f "$OUT/jaxcache.tgz"
@@ -41,13 +46,16 @@ trap pack EXIT
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 20 > "$grid/nvidia_smi.csv" 2>&1 &
 smi=$!
 t0=$(date +%s)
-timeout --kill-after=20 "$train_deadline" python -m experiments.run --name "$name" --compile-cache "$cache" "$@" > "$grid/grid.log" 2>&1
+timeout --kill-after=20 "$train_deadline" python -m experiments.run --name "$name" --out-root "$root" --compile-cache "$cache" "$@" > "$grid/grid.log" 2>&1
 echo "grid exit $? after $(( $(date +%s) - t0 )) s" | tee -a "$grid/grid.log"
 kill $smi 2>/dev/null
 
 t1=$(date +%s)
 for run in "$grid"/*/; do
   [ -d "$run/checkpoints" ] && grep -q '"method": "ac3"' "$run/config.json" 2>/dev/null || continue
+  # no preallocation: three notebooks at once each asked for 75 % of the card and two died of
+  # CUDA out-of-memory (2026-12-16, pan_ac3_2026-12-16)
+  XLA_PYTHON_CLIENT_PREALLOCATE=false \
   timeout --kill-after=10 "$diag_deadline" python experiments/notebooks/run_notebook.py q_diagnostics \
     --script --param "run_dir=$run" > "$run/diagnostics.log" 2>&1 &
 done
