@@ -352,29 +352,46 @@ def _start_weights(storage: Storage, window: int, weights: jax.Array | None) -> 
 class DrawTable:
     """Precomputed sampling table for flat weights w[M]: its cumsum and, per index, the next
     positive-weight index. Build once per storage state (e.g. once per training iteration: the
-    storage does not change during the update scan) and draw from it many times."""
+    storage does not change during the update scan) and draw from it many times.
+
+    ``binary`` (weights known to be 0/1, as valid starts times success flags are): the table
+    also lists the positive indices in order (``order``), and a draw is one gather,
+    ``order[floor(u)]`` for u uniform in [0, #positives), instead of a binary search over the
+    cumsum. That is the index the search returns for the same u (for 0/1 weights the first i
+    with cs[i] > u is the (floor(u)+1)-th positive index), so samples are unchanged; the search
+    is a loop of log2(M) dependent steps in every update, the gather is not."""
 
     w: jax.Array  # f32[M]
     cs: jax.Array  # f32[M]
     nxt: jax.Array  # int32[M]
+    order: jax.Array | None = None  # int32[M]: positive indices first, in order (binary only)
+    binary: bool = struct.field(pytree_node=False, default=False)
 
 
-def draw_table(w: jax.Array) -> DrawTable:
+def draw_table(w: jax.Array, binary: bool = False) -> DrawTable:
+    """``binary=True`` promises that every weight is 0 or 1 (not checked: a traced value)."""
     M = w.shape[0]
     ar = jnp.arange(M)
     pos = w > 0
     nxt = jax.lax.cummin(jnp.where(pos, ar, M), reverse=True)  # next positive index >= i
     last_pos = jnp.max(jnp.where(pos, ar, -1))
     nxt = jnp.where(nxt >= M, last_pos, nxt)
-    return DrawTable(w=w, cs=jnp.cumsum(w), nxt=nxt.astype(jnp.int32))
+    order = jnp.nonzero(pos, size=M, fill_value=0)[0].astype(jnp.int32) if binary else None
+    return DrawTable(w=w, cs=jnp.cumsum(w), nxt=nxt.astype(jnp.int32), order=order,
+                     binary=binary)
 
 
 def _draw_from(key: jax.Array, table: DrawTable, n: int) -> tuple[jax.Array, jax.Array]:
     M = table.w.shape[0]
     total = table.cs[-1]
     u = jax.random.uniform(key, (n,), jnp.float32) * total
-    idx = jnp.clip(jnp.searchsorted(table.cs, u, side="right"), 0, M - 1)
-    idx = jnp.where(total > 0, jnp.clip(table.nxt[idx], 0, M - 1), 0)
+    if table.binary:
+        count = total.astype(jnp.int32)  # exact: 0/1 weights, M < 2^24
+        k = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, jnp.maximum(count - 1, 0))
+        idx = jnp.where(total > 0, table.order[k], 0)
+    else:
+        idx = jnp.clip(jnp.searchsorted(table.cs, u, side="right"), 0, M - 1)
+        idx = jnp.where(total > 0, jnp.clip(table.nxt[idx], 0, M - 1), 0)
     ok = (total > 0) & (table.w[idx] > 0)
     return idx.astype(jnp.int32), ok
 
@@ -513,7 +530,7 @@ def sample(
     fs = _normalise_frame_stack(frame_stack)
     L = window_len(chunk_len, nstep, n_max)
     w = _start_weights(storage, max(int(chunk_len), L), weights).reshape(-1)
-    flat, ok = _draw(key, w, int(batch_size))
+    flat, ok = _draw_from(key, draw_table(w, binary=weights is None), int(batch_size))
     return _gather(storage, flat, ok, chunk_len, nstep, fs, source, L)
 
 
@@ -557,11 +574,12 @@ def _mixed_part(
     return _select(is_demo, b_on, b_dm)
 
 
-def _tables(online, demos, chunk_len, nstep, w_on=None, w_dm=None,
-            n_max=None) -> tuple[DrawTable, DrawTable]:
+def _tables(online, demos, chunk_len, nstep, w_on=None, w_dm=None, n_max=None,
+            binary: tuple[bool, bool] = (False, False)) -> tuple[DrawTable, DrawTable]:
+    """``binary``: per storage, whether its weights are 0/1 (None, or success_weights)."""
     W = max(int(chunk_len), window_len(chunk_len, nstep, n_max))
-    return (draw_table(_start_weights(online, W, w_on).reshape(-1)),
-            draw_table(_start_weights(demos, W, w_dm).reshape(-1)))
+    return (draw_table(_start_weights(online, W, w_on).reshape(-1), binary[0] or w_on is None),
+            draw_table(_start_weights(demos, W, w_dm).reshape(-1), binary[1] or w_dm is None))
 
 
 @struct.dataclass
@@ -580,7 +598,7 @@ def prepare_mixed(online: Storage, demos: Storage, chunk_len: int, nstep: NStep,
     succ = None
     if merged:
         succ = _tables(online, demos, chunk_len, nstep, success_weights(online),
-                       success_weights(demos), n_max)
+                       success_weights(demos), n_max, binary=(True, True))
     return MixedTables(rest=_tables(online, demos, chunk_len, nstep, n_max=n_max), succ=succ)
 
 

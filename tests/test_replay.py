@@ -488,6 +488,32 @@ def test_draw_exact_weights():
     assert np.all(np.abs(freq - p) < 5 * np.sqrt(p * (1 - p) / idx.size) + 1e-9)
 
 
+@pytest.mark.parametrize("case", ["random", "all_zero", "one_positive", "last_only", "all_one"])
+def test_binary_table_draws_what_the_search_draws(case):
+    """0/1 weights: the gather over the ordered positive indices returns, for every draw, the
+    index the cumsum search returns (same key, so the same u), and ok where the search has it;
+    the index list matches NumPy's nonzero."""
+    M = 3000
+    rng = np.random.default_rng(11)
+    w = {"random": (rng.random(M) < 0.3), "all_zero": np.zeros(M, bool),
+         "one_positive": np.eye(1, M, 1234, dtype=bool)[0],
+         "last_only": np.eye(1, M, M - 1, dtype=bool)[0], "all_one": np.ones(M, bool)}[case]
+    w = jnp.asarray(w.astype(np.float32))
+
+    @jax.jit
+    def both(key):
+        return (replay._draw_from(key, replay.draw_table(w), 4096),
+                replay._draw_from(key, replay.draw_table(w, binary=True), 4096))
+
+    (i_s, ok_s), (i_b, ok_b) = jax.tree.map(np.asarray, both(jax.random.key(2)))
+    np.testing.assert_array_equal(i_b, i_s)
+    np.testing.assert_array_equal(ok_b, ok_s)
+    assert ok_b.all() == (case != "all_zero") and (i_b == 0).all() == (case == "all_zero")
+    pos = np.flatnonzero(np.asarray(w))
+    order = np.asarray(replay.draw_table(w, binary=True).order)
+    np.testing.assert_array_equal(order[:pos.size], pos)
+
+
 @pytest.mark.parametrize("succ", [None, 0.5])
 def test_prepared_tables_match_direct_sampling(stream, succ):
     """prepare_mixed (draw tables built once per iteration) gives the very same batch."""

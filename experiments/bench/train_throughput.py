@@ -3,7 +3,10 @@ several batch sizes, and env steps/s + updates/s of the full collect-and-update 
 
   python experiments/bench/train_throughput.py --task saucepan_to_hob --batch-sizes 256 1024 2048
 
-Writes experiments/results/train_throughput.json (device, jax version, date, command).
+Writes experiments/results/train_throughput.json (device, jax version, date, command, XLA_FLAGS).
+Each update-only row also has ``kernels_per_update`` (launches in the compiled scan body, see
+``hlo_stats.py``; a nested loop counts once) and ``us_per_kernel`` (time per update divided by
+it). ``xla_flags.py`` runs this script under several XLA flag settings.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 from ac3_jax.config import AgentConfig, NetworkConfig, RewardConfig, load_preset  # noqa: E402
 from ac3_jax.multiseed import stack, unstack  # noqa: E402
 from ac3_jax.train import DemoArrays, Trainer  # noqa: E402
+from experiments.bench.hlo_stats import kernel_stats  # noqa: E402
 
 
 def build(task: str, preset: str, overrides: dict, env_options: dict):
@@ -58,6 +62,8 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
     else:
         f = jax.jit(run, donate_argnums=(0,))
     t0 = time.perf_counter()
+    f = f.lower(ts, const).compile()  # ahead of time, so the optimised HLO can be counted
+    kernels = kernel_stats(f.as_text())
     ts, l = f(ts, const)
     jax.block_until_ready(l)
     compile_s = time.perf_counter() - t0
@@ -68,8 +74,14 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
         jax.block_until_ready(l)
         times.append(time.perf_counter() - t0)
     best = min(times)
+    # The scan's body is one update: its launches (+ the loop condition's) run one after the
+    # other, so time per update / launches is the mean cost of one (experiments/bench/hlo_stats.py).
+    body = kernels["while_bodies"][0] if kernels["while_bodies"] else None
+    per_update = body["launches"] + body["condition_launches"] if body else None
     return {"compile_s": compile_s, "updates_per_s": n_updates / best,
-            "ms_per_update": 1e3 * best / n_updates, "ts": ts}
+            "ms_per_update": 1e3 * best / n_updates, "kernels_per_update": per_update,
+            "us_per_kernel": 1e6 * best / n_updates / per_update if per_update else None,
+            "update_body_opcodes": kernels.get("largest_body_opcodes"), "ts": ts}
 
 
 def dump(results: dict, out: str) -> None:

@@ -1,0 +1,101 @@
+"""Count what a compiled XLA program launches: per computation of the optimised HLO
+(``jax.jit(f).lower(...).compile().as_text()``), the instructions that become device work
+(fusions, library calls such as cuBLAS GEMMs, unfused dots/convolutions, copies, ...), and
+which computations are the bodies of while loops. For the update scan of
+``train_throughput.py`` the largest while body is one gradient update, so its count is the
+number of kernels one update runs one after the other: time per update / that count is the
+average cost of a kernel, which tells a latency-bound update (many kernels of a few µs) from a
+FLOP-bound one.
+
+Fused computations (``%fused_*``) and the small reducer regions that other instructions apply
+are not counted on their own: they run inside the instruction that calls them.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+
+# Instructions that launch no device work of their own.
+FREE = frozenset({"parameter", "constant", "get-tuple-element", "tuple", "bitcast",
+                  "after-all", "partition-id", "replica-id", "opt-barrier"})
+
+_COMP = re.compile(r"^(ENTRY\s+)?%([\w.\-]+)\s*\(.*\)\s*->.*\{\s*$")
+_INSTR = re.compile(r"^\s+(ROOT\s+)?%[\w.\-]+\s*=\s*(.*)$")
+_OPCODE = re.compile(r"([a-z][a-z0-9\-]*)\(")
+_BODY = re.compile(r"body=%([\w.\-]+)")
+_COND = re.compile(r"condition=%([\w.\-]+)")
+
+
+def _opcode(rhs: str) -> str | None:
+    """The opcode of an instruction's right-hand side ``TYPE opcode(operands), attrs``: the
+    first ``name(`` after the (possibly tuple-shaped) type."""
+    depth = 0
+    for i, ch in enumerate(rhs):  # skip a tuple type "(f32[2], s32[])" first
+        if ch == "(":
+            depth += 1
+        elif ch == ")":
+            depth -= 1
+        elif ch == " " and depth == 0:
+            m = _OPCODE.search(rhs, i)
+            return m.group(1) if m else None
+    return None
+
+
+def parse(text: str) -> dict:
+    """→ {"computations": {name: Counter(opcode)}, "entry": name, "while_bodies": [names],
+    "while_conditions": {body name: condition name}}."""
+    comps: dict[str, Counter] = {}
+    entry, cur, bodies, conds = None, None, [], {}
+    for line in text.splitlines():
+        m = _COMP.match(line)
+        if m:
+            cur = m.group(2)
+            comps[cur] = Counter()
+            if m.group(1):
+                entry = cur
+            continue
+        if line.strip() == "}":
+            cur = None
+            continue
+        if cur is None:
+            continue
+        mi = _INSTR.match(line)
+        if not mi:
+            continue
+        op = _opcode(mi.group(2))
+        if op is None:
+            continue
+        comps[cur][op] += 1
+        if op == "while":
+            b, c = _BODY.search(line), _COND.search(line)
+            if b:
+                bodies.append(b.group(1))
+                if c:
+                    conds[b.group(1)] = c.group(1)
+    return {"computations": comps, "entry": entry, "while_bodies": bodies,
+            "while_conditions": conds}
+
+
+def _launches(c: Counter) -> int:
+    return sum(n for op, n in c.items() if op not in FREE)
+
+
+def kernel_stats(text: str) -> dict:
+    """Launch counts of the entry computation and of each while body (largest first; its
+    condition, run once per trip too, apart), with the opcode mix of the largest body.
+    Computations that other instructions run inside themselves (fused computations, reducer
+    regions) are not listed."""
+    p = parse(text)
+    comps = p["computations"]
+    bodies = sorted(set(p["while_bodies"]), key=lambda b: -_launches(comps.get(b, Counter())))
+    conds = p["while_conditions"]
+    out = {"entry_launches": _launches(comps.get(p["entry"], Counter())),
+           "while_bodies": [{"name": b, "launches": _launches(comps.get(b, Counter())),
+                             "condition_launches": _launches(comps.get(conds.get(b, ""), Counter()))}
+                            for b in bodies]}
+    if bodies:
+        mix = comps.get(bodies[0], Counter())
+        out["largest_body_opcodes"] = dict(sorted(((k, v) for k, v in mix.items() if k not in FREE),
+                                                  key=lambda kv: -kv[1]))
+    return out

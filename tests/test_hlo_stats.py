@@ -1,0 +1,78 @@
+"""experiments/bench/hlo_stats.py: launch counts of optimised HLO, on a hand-written module
+whose counts are known, and on a jitted scan compiled here (CPU)."""
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments.bench.hlo_stats import kernel_stats, parse  # noqa: E402
+
+MODULE = """HloModule m, is_scheduled=true
+
+%fused_computation (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  ROOT %e = f32[4]{0} exponential(%p)
+}
+
+%body (s: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %s = (s32[], f32[4]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%s), index=0
+  %x = f32[4]{0} get-tuple-element(%s), index=1
+  %f = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused_computation
+  %g = f32[4]{0} custom-call(%f), custom_call_target="__cublas$gemm"
+  %h = f32[4]{0} fusion(%g), kind=kLoop, calls=%fused_computation
+  ROOT %t = (s32[], f32[4]{0}) tuple(%i, %h)
+}
+
+%cond (s: (s32[], f32[4])) -> pred[] {
+  %s = (s32[], f32[4]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%s), index=0
+  %c = s32[] constant(10)
+  ROOT %lt = pred[] compare(%i, %c), direction=LT
+}
+
+ENTRY %main (a: f32[4]) -> f32[4] {
+  %a = f32[4]{0} parameter(0)
+  %z = s32[] constant(0)
+  %t = (s32[], f32[4]{0}) tuple(%z, %a)
+  %w = (s32[], f32[4]{0}) while(%t), condition=%cond, body=%body
+  ROOT %r = f32[4]{0} get-tuple-element(%w), index=1
+}
+"""
+
+
+def test_counts_of_a_known_module():
+    p = parse(MODULE)
+    assert p["entry"] == "main" and p["while_bodies"] == ["body"]
+    assert p["while_conditions"] == {"body": "cond"}
+    assert dict(p["computations"]["body"]) == {"parameter": 1, "get-tuple-element": 2,
+                                               "fusion": 2, "custom-call": 1, "tuple": 1}
+    s = kernel_stats(MODULE)
+    assert s["entry_launches"] == 1  # the while; tuple/gte/constant/parameter launch nothing
+    assert s["while_bodies"] == [{"name": "body", "launches": 3, "condition_launches": 1}]
+    assert s["largest_body_opcodes"] == {"fusion": 2, "custom-call": 1}
+
+
+def test_scan_body_is_the_largest_while_body():
+    """One scan with a 3-matmul body and one with a 1-matmul body in one program: two while
+    bodies, the longer one first, each running at least its dots."""
+    def f(w, x):
+        def long_body(c, _):
+            return jnp.tanh(jnp.sin(c @ w) @ w) @ w, None
+
+        def short_body(c, _):
+            return jnp.tanh(c @ w), None
+
+        a, _ = jax.lax.scan(long_body, x, None, length=5)
+        b, _ = jax.lax.scan(short_body, x, None, length=7)
+        return a + b
+
+    text = jax.jit(f).lower(jnp.ones((8, 8)), jnp.ones((4, 8))).compile().as_text()
+    s = kernel_stats(text)
+    assert len(s["while_bodies"]) == 2
+    long_, short = s["while_bodies"]
+    assert long_["launches"] > short["launches"] >= 1
+    assert long_["launches"] >= 3  # three dependent matmuls cannot share one kernel
