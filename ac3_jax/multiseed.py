@@ -38,6 +38,7 @@ import numpy as np
 from ac3_jax.config import TrainConfig, validate
 from ac3_jax.metrics import to_python
 from ac3_jax.train import (DemoArrays, Hyper, RunLog, Trainer, bar_postfix, next_multiple,
+                           precompile_async,
                            per_iteration, progress_step, start_schedules)
 
 MEMBER_FIELDS = ("seed", "run_dir", "agent.nstep")
@@ -211,8 +212,12 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
         for run, m in zip(runs, per_seed(trainer.vmapped_evaluate(ts, const, ke))):
             run.log_eval(step, m, time.time() - t0)
 
+    pre = (precompile_async(trainer.vmapped_jit(), (ts, const, hyper), log)
+           if cfg.precompile else None)
     if step == 0:
         do_eval(ts, 0)
+    if pre is not None:
+        pre.join()
     stopped_early = False
     while step < cfg.total_env_steps and not stopped_early:
         ts, m = trainer.vmapped_iteration(ts, const, hyper)  # the old ts is donated: never reuse it

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -46,6 +47,26 @@ class DemoArrays:
     rewards: Any
     lengths: Any
     terminated: Any
+
+
+def precompile_async(jitted: Any, args: tuple, log: Callable[[str], None] = print
+                     ) -> threading.Thread:
+    """Compile ``jitted`` for ``args`` in a background thread while the caller goes on (e.g.
+    with the first evaluation, whose compile then overlaps this one); join the thread before
+    the first call. JAX keeps both the trace of ``lower`` and the executable of ``compile`` in
+    its in-memory caches, so the call neither traces nor compiles again (checked on CPU with
+    ``JAX_LOG_COMPILES=1``: one trace and one compile of the iteration; ``Trainer.trace_count``
+    and ``compile_count`` stay 1). A failure here is only logged: the call then compiles as it
+    would have."""
+    def work():
+        try:
+            jitted.lower(*args).compile()
+        except Exception as e:  # noqa: BLE001
+            log(f"background compile failed ({type(e).__name__}: {e}); the first call compiles")
+
+    th = threading.Thread(target=work, name="precompile", daemon=True)
+    th.start()
+    return th
 
 
 @struct.dataclass
@@ -351,9 +372,13 @@ class Trainer:
         (every leaf [S, ...]), and ``hyper`` (a ``Hyper`` of [S] leaves, or None: the config's
         static values for all); one jit of ``jax.vmap`` of the iteration, the stacked train state
         donated (do not use ``ts`` after the call). Metrics come back as [S, ...]."""
+        return self.vmapped_jit()(ts, const, hyper)
+
+    def vmapped_jit(self):
+        """The jitted vmapped iteration (built on first use)."""
         if self._vmapped is None:
             self._vmapped = jax.jit(self._vmapped_impl, donate_argnums=(0,))
-        return self._vmapped(ts, const, hyper)
+        return self._vmapped
 
     @property
     def vmapped_compile_count(self) -> int:
@@ -582,8 +607,11 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         m = to_python(trainer.evaluate(ts, const, ke))
         return run.log_eval(step, m, time.time() - t0)
 
+    pre = precompile_async(trainer._iteration, (ts, const, None), log) if cfg.precompile else None
     if step == 0:
         do_eval(ts, 0)
+    if pre is not None:
+        pre.join()
     stopped_early = False
     while step < cfg.total_env_steps and not stopped_early:
         ts, m = trainer.iteration(ts, const)

@@ -225,6 +225,33 @@ def test_max_wall_s_stops_early_with_eval_and_checkpoint(probe, tmp_path):
     assert sorted(int(p.name) for p in ck.iterdir() if p.name.isdigit()) == [per_iter]
 
 
+def test_iteration_precompiled_in_background_compiles_once(probe, tmp_path, caplog):
+    """precompile (default on): the iteration is compiled once, by the background thread while
+    the first evaluation runs, and the loop's calls reuse it (no second trace or compile);
+    the results equal a run without it (the bit-for-bit resume test runs with it too)."""
+    env, mk, demos = probe
+    # shapes no other test compiles, so no in-memory cache entry can stand in for the compile
+    kw = dict(total_env_steps=30, updates_per_iter=3, env_steps_per_iter=5, num_envs=3)
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level("WARNING"):
+            on = train(tiny_config(tmp_path / "on", **kw), mk, demos, log=lambda s: None)
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    compiles = [r for r in caplog.records if "Compiling jit(_iteration_impl)" in r.getMessage()]
+    assert [r.threadName for r in compiles] == ["precompile"]
+    assert (on["retraces"], on["compiles"]) == (1, 1)
+    off = train(tiny_config(tmp_path / "off", precompile=False, **kw), mk, demos, log=lambda s: None)
+    for k in ("env_steps", "updates", "final_success_rate", "success_last3_mean"):
+        assert on[k] == off[k]
+    rows = [(tmp_path / d / "run" / "metrics.jsonl").read_text().splitlines() for d in ("on", "off")]
+    def strip(lines):  # wall-clock fields differ
+        return [{k: v for k, v in json.loads(l).items()
+                 if not (k.startswith("time/") or k.endswith("_s"))} for l in lines]
+
+    assert strip(rows[0]) == strip(rows[1])
+
+
 def test_actor_batch_success_draws_only_successful_samples(probe, tmp_path):
     """With every online episode marked failed, the actor's own batch comes from the demos only
     (all successful), while the critic's batch still holds online samples."""
