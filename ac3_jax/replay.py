@@ -396,14 +396,16 @@ def _draw_from(key: jax.Array, table: DrawTable, n: int) -> tuple[jax.Array, jax
     return idx.astype(jnp.int32), ok
 
 
-def _draw(key: jax.Array, w: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+def _draw(key: jax.Array, w: jax.Array, n: int, binary: bool = False
+          ) -> tuple[jax.Array, jax.Array]:
     """Draw n flat indices from unnormalised weights w[M] (with replacement). Returns (idx, ok).
 
-    cumsum + searchsorted; a zero-weight index is never returned (a landing on one, possible only
-    through float rounding, moves to the next positive index). All-zero weights: idx 0, ok False.
+    cumsum + searchsorted (``binary``: 0/1 weights, one gather, see :class:`DrawTable`); a
+    zero-weight index is never returned (a landing on one, possible only through float
+    rounding, moves to the next positive index). All-zero weights: idx 0, ok False.
     The f32 cumsum is exact for 0/1 weights while M < 2^24 (16.7M rows).
     """
-    return _draw_from(key, draw_table(w), n)
+    return _draw_from(key, draw_table(w, binary), n)
 
 
 def _gather_obs(
@@ -530,7 +532,7 @@ def sample(
     fs = _normalise_frame_stack(frame_stack)
     L = window_len(chunk_len, nstep, n_max)
     w = _start_weights(storage, max(int(chunk_len), L), weights).reshape(-1)
-    flat, ok = _draw_from(key, draw_table(w, binary=weights is None), int(batch_size))
+    flat, ok = _draw(key, w, int(batch_size), binary=weights is None)
     return _gather(storage, flat, ok, chunk_len, nstep, fs, source, L)
 
 
