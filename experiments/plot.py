@@ -25,7 +25,9 @@ Grids run apart (e.g. AC3 in one device call, BC in another) are overlaid with `
 draws every entry of all the grids, each labelled ``method [grid]``, into ``compare_<x>.png`` and
 ``compare_wallclock.png`` in the first grid's folder. ``--x updates`` puts every method on its
 gradient updates (an env-step method's evaluation step × its updates per env step), so BC is a
-curve beside AC3 instead of a line; the title lists every card the runs used.
+curve beside AC3 instead of a line; the title lists every card the runs used. ``--partial``
+also draws runs that were cut off before writing their summary (a device call's deadline),
+from the evaluations they logged, labelled ``, cut``.
 """
 
 from __future__ import annotations
@@ -44,9 +46,13 @@ if str(ROOT) not in sys.path:
 from experiments.run import DEFAULT_OUT_ROOT, eval_curve, summarize  # noqa: E402
 
 
-def load_grid(grid_dir: Path) -> dict:
+def load_grid(grid_dir: Path, partial: bool = False) -> dict:
+    """The grid's summary; with ``partial`` recomputed with the runs cut off before their
+    summary (a device deadline) included, each such entry listing them in ``unfinished_runs``."""
     grid_dir = Path(grid_dir)
     path = grid_dir / "summary.json"
+    if partial:
+        return summarize(grid_dir, write=False, partial=True)
     if not path.exists():  # e.g. a grid still running: aggregate what is finished
         return summarize(grid_dir, write=False)
     return json.loads(path.read_text())
@@ -85,19 +91,22 @@ def _updates_per_step(e: dict) -> float:
     return float(e.get("updates_mean") or 0.0) / float(e["env_steps_mean"])
 
 
-def collect(grid_dirs: list, x_axis: str = "steps") -> tuple[dict, list[str]]:
+def collect(grid_dirs: list, x_axis: str = "steps", partial: bool = False) -> tuple[dict, list[str]]:
     """Entries and curves of one or more grids: ({(task, label): (entry, curves)}, grid names).
     With several grids each label is ``method [grid folder]``; ``x_axis = "updates"`` scales
-    each curve's steps by its entry's updates per env step (BC: 1)."""
+    each curve's steps by its entry's updates per env step (BC: 1). ``partial`` includes runs
+    cut off before their summary; their labels end in ``, cut``."""
     if x_axis not in X_AXES:
         raise ValueError(f"x_axis={x_axis!r}: allowed values are {X_AXES}")
     grids = [Path(g) for g in grid_dirs]
     data, names = {}, []
     for g in grids:
-        s = load_grid(g)
+        s = load_grid(g, partial)
         names.append(s.get("name", g.name))
         for e in s["entries"]:
             label = e["method"] if len(grids) == 1 else f"{e['method']} [{g.name}]"
+            if e.get("unfinished_runs"):
+                label += ", cut"
             if (e["task"], label) in data:
                 raise ValueError(f"{g}: {e['task']}/{label} given twice")
             c = entry_curves(g, e)
@@ -107,7 +116,8 @@ def collect(grid_dirs: list, x_axis: str = "steps") -> tuple[dict, list[str]]:
     return data, names
 
 
-def plot_grid(grid_dir: Path, extra: tuple = (), x_axis: str = "steps") -> list[Path]:
+def plot_grid(grid_dir: Path, extra: tuple = (), x_axis: str = "steps",
+              partial: bool = False) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -115,7 +125,7 @@ def plot_grid(grid_dir: Path, extra: tuple = (), x_axis: str = "steps") -> list[
 
     grid_dir = Path(grid_dir)
     grids = [grid_dir, *[Path(g) for g in extra]]
-    data, names = collect(grids, x_axis)
+    data, names = collect(grids, x_axis, partial)
     entries = [e for e, _ in data.values()]
     if not entries:
         raise ValueError(f"{', '.join(map(str, grids))}: no finished runs to plot")
@@ -192,6 +202,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
                    help="more grid folders to overlay (writes compare_*.png into the first)")
     p.add_argument("--x", dest="x_axis", choices=X_AXES, default="steps",
                    help="x of the first figure: env steps (BC as its final score) or gradient updates")
+    p.add_argument("--partial", action="store_true",
+                   help="also draw runs cut off before their summary.json (e.g. by a device "
+                        "deadline), from their evaluations so far; labelled ', cut'")
     args = p.parse_args(argv)
     if not args.grid_dir and not args.name:
         p.error("give a grid folder or --name")
@@ -201,7 +214,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     for g in args.extra:
         if not Path(g).is_dir():
             p.error(f"--with: {g} is not a folder")
-    paths = plot_grid(grid_dir, tuple(args.extra), args.x_axis)
+    paths = plot_grid(grid_dir, tuple(args.extra), args.x_axis, args.partial)
     for path in paths:
         print(f"wrote {path}")
     return paths

@@ -8,7 +8,9 @@ card), each followed by the command that regenerates that grid. ``--readme`` als
 block between ``<!-- results:begin -->`` and ``<!-- results:end -->`` in README.md (``--readme-path
 PATH`` for another file; the markers are added in a "## Results" section at the end if missing),
 with the command that regenerates the block itself under it. Arguments may be summary files or
-grid folders.
+grid folders. ``--partial`` summarises each grid afresh from its run folders and includes runs
+that were cut off before writing their summary (a device call's deadline), marked ``, cut``
+with a note under the table; their numbers are those of their evaluations so far.
 """
 
 from __future__ import annotations
@@ -53,10 +55,18 @@ def _display(path: Path) -> str:
         return str(path)
 
 
-def load(path: str | Path) -> tuple[Path, dict]:
+def load(path: str | Path, partial: bool = False) -> tuple[Path, dict]:
     p = Path(path)
     if p.is_dir():
         p = p / "summary.json"
+    if partial:
+        if not p.parent.is_dir():
+            raise FileNotFoundError(f"{p.parent} is not a grid folder")
+        if str(ROOT) not in sys.path:
+            sys.path.insert(0, str(ROOT))
+        from experiments.run import summarize
+
+        return p, summarize(p.parent, write=False, partial=True)
     if not p.exists():
         raise FileNotFoundError(f"{p} not found (run experiments/run.py for that grid first)")
     return p, json.loads(p.read_text())
@@ -73,7 +83,8 @@ def rows(summary: dict) -> list[list[str]]:
         steps = _num(e["env_steps_mean"])
         if e.get("trainer_method") == "bc" or not e["env_steps_mean"]:
             steps = f"{steps} ({_num(e['updates_mean'])} updates)"
-        out.append([e["task"], e["method"], succ, steps,
+        method = e["method"] + (", cut" if e.get("unfinished_runs") else "")
+        out.append([e["task"], method, succ, steps,
                     _duration(e["wall_s_mean"], e["wall_s_std"]), e.get("device") or "–"])
     return out
 
@@ -89,6 +100,9 @@ def table(summary: dict, source: Path) -> str:
     lines += ["", f"Success: per seed the mean eval success rate of the last 3 evaluations "
               f"({'/'.join(map(str, eps)) or '?'} episodes each); ± is the population std over "
               "seeds. Wall-clock includes start-up and compilation."]
+    if any(e.get("unfinished_runs") for e in summary["entries"]):
+        lines += ["", "cut: the run was killed by the device call's deadline before it wrote its "
+                  "summary; success, steps and wall-clock are those of its evaluations so far."]
     cmds = summary.get("commands") or ([summary["command"]] if summary.get("command") else [])
     if cmds:
         lines += ["", "Regenerate (finished runs are skipped; `--force` retrains):", ""]
@@ -96,10 +110,10 @@ def table(summary: dict, source: Path) -> str:
     return "\n".join(lines)
 
 
-def render(paths: list[str | Path]) -> str:
+def render(paths: list[str | Path], partial: bool = False) -> str:
     parts = []
     for p in paths:
-        src, s = load(p)
+        src, s = load(p, partial)
         parts.append(table(s, src))
     return "\n\n".join(parts)
 
@@ -121,12 +135,15 @@ def main(argv: list[str] | None = None) -> str:
     p.add_argument("--readme", action="store_true",
                    help="replace the results block of README.md (or of --readme-path)")
     p.add_argument("--readme-path", default=str(ROOT / "README.md"), help="default %(default)s")
+    p.add_argument("--partial", action="store_true",
+                   help="summarise the grids afresh, runs cut off before their summary included")
     args = p.parse_args(argv)
-    out = render(args.summaries)
+    out = render(args.summaries, args.partial)
     print(out)
     if args.readme:
         regen = shlex.join(["python", "experiments/results_table.py", "--readme",
-                            *[_display(load(s)[0]) for s in args.summaries]])
+                            *(["--partial"] if args.partial else []),
+                            *[_display(load(s, args.partial)[0]) for s in args.summaries]])
         block = out + f"\n\nThis block: `{regen}`"
         path = Path(args.readme_path)
         text = path.read_text() if path.exists() else ""

@@ -66,6 +66,7 @@ import dataclasses
 import datetime as _dt
 import json
 import os
+import re
 import shlex
 import shutil
 import sys
@@ -678,11 +679,51 @@ def eval_curve(run_dir: Path) -> list[dict]:
     return [by_step[s] for s in sorted(by_step)]
 
 
-def run_record(run_dir: Path) -> dict | None:
-    """Per-run numbers for the grid summary, or None if the run is not finished."""
+def _logged_device(run_dir: Path) -> str | None:
+    """The card a run printed at start (``device=... demos=`` in ``<grid>/<run>.log``), or None."""
+    log = run_dir.parent / f"{run_dir.name}.log"
+    try:
+        m = re.search(r"device=(.+?) demos=", log.read_text(errors="replace"))
+    except OSError:
+        return None
+    return m.group(1) if m else None
+
+
+def partial_record(run_dir: Path) -> dict | None:
+    """Per-run numbers of a run that was cut off before its ``summary.json`` (e.g. killed by a
+    device call's deadline while saving), from its evaluations so far; None without a marker or
+    an evaluation. Marked ``unfinished``; the score is the mean of its last 3 evaluations, as for
+    a finished run. Env steps and updates are those of its last evaluation (BC: updates only)."""
+    run_dir = Path(run_dir)
+    marker = read_marker(run_dir)
+    curve = [e for e in eval_curve(run_dir) if e.get("eval/success_rate") is not None]
+    if not marker or not curve:
+        return None
+    cfg = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").exists() else {}
+    step = int(curve[-1]["step"])
+    if marker["method"] == "bc":
+        env_steps, updates = 0, step
+    else:
+        per_iter = int(cfg.get("env_steps_per_iter", 0)) * int(cfg.get("num_envs", 0))
+        env_steps = step
+        updates = step * int(cfg["updates_per_iter"]) // per_iter if per_iter else None
+    last3 = [e["eval/success_rate"] for e in curve[-3:]]
+    return {
+        "folder": run_dir.name, "seed": marker.get("seed", cfg.get("seed")),
+        "success_last3_mean": sum(last3) / len(last3), "trainer_success_last3_mean": None,
+        "final_success_rate": curve[-1]["eval/success_rate"], "env_steps": env_steps,
+        "updates": updates, "steps": step, "wall_s": float(curve[-1]["wall_total_s"]),
+        "device": _logged_device(run_dir), "attempts": len(marker.get("attempts", [])) or 1,
+        "eval_episodes": cfg.get("eval_episodes"), "marker": marker, "unfinished": True,
+    }
+
+
+def run_record(run_dir: Path, partial: bool = False) -> dict | None:
+    """Per-run numbers for the grid summary, or None if the run is not finished (with
+    ``partial``: an unfinished run's numbers so far, see ``partial_record``)."""
     run_dir = Path(run_dir)
     if not (run_dir / "summary.json").exists():
-        return None
+        return partial_record(run_dir) if partial else None
     s = json.loads((run_dir / "summary.json").read_text())
     marker = read_marker(run_dir) or {}
     curve = eval_curve(run_dir)
@@ -775,12 +816,16 @@ def grid_commands(name: str, out_root: Path | None, entries: list[dict]) -> list
 
 
 def summarize(grid_dir: Path, command: str | None = None, out_root: Path | None = None,
-              extra: dict | None = None, write: bool = True) -> dict:
-    """Aggregate every finished run in ``grid_dir`` (into ``grid_dir/summary.json`` if write)."""
+              extra: dict | None = None, write: bool = True, partial: bool = False) -> dict:
+    """Aggregate every finished run in ``grid_dir`` (into ``grid_dir/summary.json`` if write).
+    ``partial`` also takes runs cut off before their summary (each entry then lists them as
+    ``unfinished_runs``); it is for figures and cannot be combined with ``write``."""
+    if partial and write:
+        raise ValueError("summarize: partial=True is for reading only (write=False)")
     grid_dir = Path(grid_dir)
     groups: dict[tuple[str, str], list[dict]] = {}
     for d in sorted(p for p in grid_dir.iterdir() if p.is_dir()):
-        rec = run_record(d)
+        rec = run_record(d, partial=partial)
         if rec is None or not rec["marker"]:
             continue
         m = rec["marker"]
@@ -810,6 +855,8 @@ def summarize(grid_dir: Path, command: str | None = None, out_root: Path | None 
         e["eval_episodes"] = recs[0]["eval_episodes"]
         e["attempts_per_seed"] = [r["attempts"] for r in recs]
         e["set"] = _common_overrides(m)
+        if partial:
+            e["unfinished_runs"] = [r["folder"] for r in recs if r.get("unfinished")]
         e["command"] = regen_command(grid_dir.name, out_root, m.get("ablation"), [task], [label],
                                      seeds, m["preset"], e["set"])
         entries.append(e)

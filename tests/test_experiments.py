@@ -215,6 +215,44 @@ def test_overlay_of_two_grids_on_updates(tmp_path, grid):
         xplot.collect([g], "time")
 
 
+def test_partial_plots_runs_cut_before_their_summary(tmp_path):
+    """A run killed after its evaluations but before summary.json (a device deadline) is left
+    out of the summary, and ``--partial`` draws it: score = mean of its last 3 evaluations,
+    env steps and updates from its last evaluation and config (BC: updates only), the card
+    from its log, labelled ', cut'; partial summaries are never written."""
+    g = tmp_path / "cut"
+    _fake_run(g / "t-ac3-s0", 0, [[(0, 0.0, 1.0), (64, 0.2, 2.0), (128, 0.5, 3.0), (192, 0.8, 4.0)]], 5.0)
+    (g / "t-ac3-s0" / "summary.json").unlink()
+    (g / "t-ac3-s0" / "config.json").write_text(json.dumps(
+        {"num_envs": 4, "env_steps_per_iter": 8, "updates_per_iter": 16, "eval_episodes": 25}))
+    (g / "t-ac3-s0.log").write_text("task=t method=ac3 device=NVIDIA H100 80GB HBM3 demos=10 seeds=[0]\n")
+    _fake_run(g / "t-bc-s0", 0, [[(0, 0.0, 1.0), (100, 0.3, 2.0)]], 3.0)
+    (g / "t-bc-s0" / "summary.json").unlink()
+    marker = json.loads((g / "t-bc-s0" / "run.json").read_text())
+    (g / "t-bc-s0" / "run.json").write_text(json.dumps({**marker, "label": "bc", "method": "bc"}))
+    assert xrun.summarize(g, write=False)["entries"] == []
+    with pytest.raises(ValueError, match="partial"):
+        xrun.summarize(g, partial=True)
+    s = xrun.summarize(g, write=False, partial=True)
+    ac3, bc = s["entries"]
+    assert ac3["unfinished_runs"] == ["t-ac3-s0"] and ac3["device"] == "NVIDIA H100 80GB HBM3"
+    assert ac3["success_mean"] == pytest.approx(np.mean([0.2, 0.5, 0.8]))
+    assert ac3["env_steps_per_seed"] == [192] and ac3["updates_per_seed"] == [192 * 16 // 32]
+    assert ac3["wall_s_per_seed"] == pytest.approx([4.0]) and ac3["final_success_per_seed"] == [0.8]
+    assert bc["env_steps_per_seed"] == [0] and bc["updates_per_seed"] == [100] and bc["device"] is None
+    data, _ = xplot.collect([g], "updates", partial=True)
+    assert set(data) == {("t", "ac3, cut"), ("t", "bc, cut")}
+    np.testing.assert_allclose(data[("t", "ac3, cut")][1]["steps"], [0, 32, 64, 96])
+    with pytest.raises(ValueError, match="no finished runs"):
+        xplot.main([str(g)])
+    assert [p.name for p in xplot.main([str(g), "--partial"])] == ["curves_steps.png", "curves_wallclock.png"]
+    table = xtable.render([g], partial=True)
+    assert "| t | ac3, cut | 0.500 ± 0.000 (1 seed) | 192 |" in table and "cut: the run was killed" in table
+    with pytest.raises(FileNotFoundError):
+        xtable.render([g])
+    assert not (g / "summary.json").exists()
+
+
 @pytest.mark.parametrize("name", ["nC", "shaping", "actor_all", "chunk_len"])
 def test_ablation_variants_validate(name):
     raw = json.loads((ROOT / "experiments" / "configs" / "ablations" / f"{name}.json").read_text())
