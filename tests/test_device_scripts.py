@@ -88,3 +88,25 @@ def test_run_grid_continues_a_stopped_run_in_a_second_call(tmp_path):
         summary = json.loads(t.extractfile("long/probe_countdown-ac3-s0/summary.json").read())
     assert "long/probe_countdown-ac3-s0/summary.attempt1.json" in names
     assert summary["env_steps"] > steps1
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("awk") is None,
+                    reason="needs bash and awk")
+@pytest.mark.parametrize("setting,ok", [("max_wall_s=240", True), ("max_wall_s=241", False),
+                                        ("bc:max_wall_s=290", False), ("max_wall_s=soon", False)])
+def test_run_grid_refuses_a_max_wall_too_close_to_the_deadline(tmp_path, setting, ok):
+    """max_wall_s must leave 60 s before the 300-s deadline for the final eval, checkpoint and
+    summary; a closer one (or a non-number) is refused before anything starts."""
+    out = tmp_path / "out"
+    env = dict(os.environ, OUT=str(out))
+    if ok:  # accepted: stop right after the check by giving experiments.run a bad task
+        env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"
+    code = _copy_code(tmp_path / "code")
+    cmd = ["bash", "experiments/device/run_grid.sh", "g", "300", "1", "--", "--tasks", "nope",
+           "--set", setting]
+    r = subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True, timeout=300)
+    if ok:
+        assert "training deadline" not in r.stderr and (out / "g.tgz").exists()
+    else:
+        assert r.returncode == 2 and f"{setting} leaves less than 60 s" in r.stderr
+        assert "max_wall_s <= 240" in r.stderr and not out.exists()

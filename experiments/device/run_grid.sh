@@ -13,6 +13,23 @@ if [ $# -lt 4 ] || [ "$4" != "--" ]; then
   echo "usage: $0 NAME TRAIN_DEADLINE_S DIAG_DEADLINE_S -- <experiments.run args>" >&2; exit 2
 fi
 name=$1; train_deadline=$2; diag_deadline=$3; shift 4
+# Every --set [LABEL:]max_wall_s=W must leave the runs AC3_MIN_MARGIN_S (default 60) before the
+# deadline: the trainer's clock starts ~10 s after this script's, and after W come the final
+# evaluation (~20 s on a shared card), the final checkpoint and the summary. On 2026-12-16
+# (pan_long) a 40-s margin killed every run while it saved, leaving no summary and no checkpoint.
+min_margin=${AC3_MIN_MARGIN_S:-60}
+for a in "$@"; do
+  case "$a" in
+    *max_wall_s=*)
+      w=${a##*=}
+      if ! awk -v d="$train_deadline" -v w="$w" -v m="$min_margin" 'BEGIN { exit !(w + 0 == w && d - w >= m) }'; then
+        echo "error: $a leaves less than ${min_margin} s before the ${train_deadline}-s training deadline" \
+             "(or is not a number); use max_wall_s <= $(( train_deadline - min_margin ))" \
+             "or set AC3_MIN_MARGIN_S" >&2
+        exit 2
+      fi ;;
+  esac
+done
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1 MPLBACKEND=Agg
 # AC3_GRID_ROOT: where the grid folder lives (default experiments/results). Put it outside the
