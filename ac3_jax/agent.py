@@ -164,17 +164,19 @@ class Agent:
 
     # ---- one update --------------------------------------------------------------------------
     def update(self, state: AgentState, batch, key: jax.Array,
-               actor_batch=None) -> tuple[AgentState, dict]:
+               actor_batch=None, lambda_q: jax.Array | None = None) -> tuple[AgentState, dict]:
         """One gradient step of critic and actor, then the soft target update. ``batch`` has
         normalised observations; ``actor_batch`` (same structure, optional) is the actor's own
         batch (``cfg.actor_batch == 'success'``), else the actor uses ``batch``.
         ``cfg.fused_update`` picks the fused (simultaneous) or the sequential (critic first)
-        form; both compute the same losses."""
+        form; both compute the same losses. ``lambda_q``: a traced λ_Q in place of
+        ``cfg.lambda_q`` (runs of one vmapped program that differ in it); None: the config's."""
         if self.use_critic and self.cfg.fused_update:
-            return self._update_fused(state, batch, key, actor_batch)
-        return self._update_sequential(state, batch, key, actor_batch)
+            return self._update_fused(state, batch, key, actor_batch, lambda_q)
+        return self._update_sequential(state, batch, key, actor_batch, lambda_q)
 
-    def fused_grads(self, state: AgentState, batch, key: jax.Array, actor_batch=None):
+    def fused_grads(self, state: AgentState, batch, key: jax.Array, actor_batch=None,
+                    lambda_q: jax.Array | None = None):
         """Gradients of the fused update: (critic grads, actor grads, metrics).
 
         1. π on [s; s'] in one actor forward (both use the current actor; only the s half
@@ -184,6 +186,7 @@ class Agent:
            themselves: copy 0 scores the executed chunk (TD loss, parameter gradients), copy 1
            scores π(s) (actor's Q term: gradients reach π(s) only)."""
         cfg = self.cfg
+        lam_q = cfg.lambda_q if lambda_q is None else lambda_q
         ab = batch if actor_batch is None else actor_batch
         n = ab.actions.shape[0]
         obs_all = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ab.obs, batch.next_obs)
@@ -200,7 +203,7 @@ class Agent:
                 obs2 = jax.tree.map(lambda a, b: jnp.stack([a, b]), batch.obs, ab.obs)
                 q = jax.vmap(self.critic_apply)(pair, obs2, acts)  # [2 copies, 2 twins, N]
             l_c, m_c = losses.td_loss(q[0], y, batch.valid)
-            l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, cfg.lambda_q)
+            l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q)
             return l_c + l_a, {**m_c, **m_a}
 
         (_, metrics), (g_c, g_pred) = jax.value_and_grad(joint, argnums=(0, 1), has_aux=True)(
@@ -226,8 +229,8 @@ class Agent:
         )
 
     def _update_fused(self, state: AgentState, batch, key: jax.Array,
-                      actor_batch=None) -> tuple[AgentState, dict]:
-        g_c, g_a, metrics = self.fused_grads(state, batch, key, actor_batch)
+                      actor_batch=None, lambda_q=None) -> tuple[AgentState, dict]:
+        g_c, g_a, metrics = self.fused_grads(state, batch, key, actor_batch, lambda_q)
         critic, critic_opt = self._step(self.critic_tx, g_c, state.critic_opt, state.critic)
         actor, actor_opt = self._step(self.actor_tx, g_a, state.actor_opt, state.actor)
         metrics["critic/grad_norm"] = optax.global_norm(g_c)
@@ -235,7 +238,7 @@ class Agent:
         return self._finish(state, actor, actor_opt, critic, critic_opt), metrics
 
     def _update_sequential(self, state: AgentState, batch, key: jax.Array,
-                           actor_batch=None) -> tuple[AgentState, dict]:
+                           actor_batch=None, lambda_q=None) -> tuple[AgentState, dict]:
         """Critic step (n-step TD), then actor step against the updated critic."""
         metrics = {}
         critic, critic_opt = state.critic, state.critic_opt
@@ -247,7 +250,7 @@ class Agent:
             metrics.update(m_c)
             metrics["critic/grad_norm"] = optax.global_norm(g_c)
         (_, m_a), g_a = jax.value_and_grad(self._actor_loss, has_aux=True)(
-            state.actor, critic, batch if actor_batch is None else actor_batch
+            state.actor, critic, batch if actor_batch is None else actor_batch, lambda_q
         )
         actor, actor_opt = self._step(self.actor_tx, g_a, state.actor_opt, state.actor)
         metrics.update(m_a)

@@ -74,17 +74,23 @@ def actor_mask(batch, cfg: AgentConfig) -> jax.Array:
     return batch.valid if cfg.actor_on_all else jnp.logical_and(batch.valid, batch.success)
 
 
+def _has_q_term(lam_q) -> bool:
+    """Whether λ_Q adds a Q term: a Python number when > 0; a traced (array) λ_Q always."""
+    return not isinstance(lam_q, (int, float)) or lam_q > 0
+
+
 def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentConfig,
-                    lam_q: float) -> tuple[jax.Array, dict]:
+                    lam_q: float | jax.Array) -> tuple[jax.Array, dict]:
     """λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·q_pi, for chunks ``pred`` [N, C, A]
-    and q_pi = min_i Q_φi(s, π(s)) [N] (None: no Q term)."""
+    and q_pi = min_i Q_φi(s, π(s)) [N] (None: no Q term). ``lam_q``: a number, or a traced
+    scalar (runs of one vmapped program that differ in agent.lambda_q)."""
     sq = (pred - batch.actions) ** 2
     bc = sq.sum((1, 2)) if cfg.bc_reduction == "sum" else sq.mean((1, 2))
     mask = actor_mask(batch, cfg)
     bc_loss, count = _masked_mean(bc, mask)
     loss = cfg.lambda_bc * bc_loss
     metrics = {"actor/bc_loss": bc_loss, "actor/b_succ": count}
-    if q_pi is not None and lam_q > 0:
+    if q_pi is not None and _has_q_term(lam_q):
         q_loss, _ = _masked_mean(-q_pi, mask)
         loss = loss + lam_q * q_loss
         metrics["actor/q_pi"] = -q_loss
@@ -97,15 +103,18 @@ def make_actor_loss(actor_apply: ActorApply, critic_apply: CriticApply | None, c
     """L(θ) = λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·min_i Q_φi(s, π(s)).
 
     With B_succ = 0 the loss and its gradient are exactly zero (the sums are divided by
-    max(B_succ, 1)). ``critic_apply=None`` (chunk-wise BC) drops the Q term."""
-    lam_q = cfg.lambda_q if lambda_q is None else lambda_q
+    max(B_succ, 1)). ``critic_apply=None`` (chunk-wise BC) drops the Q term. The returned
+    ``loss_fn(actor, critic, batch, lam_q=None)`` takes an optional traced λ_Q in place of the
+    static one."""
+    static_lam = cfg.lambda_q if lambda_q is None else lambda_q
 
-    def loss_fn(actor_params, critic_params, batch):
+    def loss_fn(actor_params, critic_params, batch, lam_q=None):
+        lam = static_lam if lam_q is None or critic_apply is None else lam_q
         pred = actor_apply(actor_params, batch.obs)  # [N, C, A]
         q_pi = None
-        if critic_apply is not None and lam_q > 0:
+        if critic_apply is not None and _has_q_term(lam):
             q_pi = critic_apply(critic_params, batch.obs, pred).min(axis=0)
-        return actor_objective(pred, q_pi, batch, cfg, lam_q)
+        return actor_objective(pred, q_pi, batch, cfg, lam)
 
     return loss_fn
 

@@ -1,8 +1,9 @@
 """Several seeds of one config trained in one process: their train states stacked on a leading
 seed axis and run through one jitted ``jax.vmap`` of the trainer's iteration and evaluator.
-More generally (``train_members``), runs whose configs differ only in the seed, the run folder and
-``agent.nstep``: n is then a traced per-run value (``train.Hyper``) over a window of
-``agent.chunk_len`` steps masked to k < n, so the n-C ablation's C = 16 variants share a program.
+More generally (``train_members``), runs whose configs differ only in the seed, the run folder,
+``agent.nstep`` and ``agent.lambda_q``: n is then a traced per-run value (``train.Hyper``) over a
+window of ``agent.chunk_len`` steps masked to k < n, so the n-C ablation's C = 16 variants share
+a program, and so does a λ_Q sweep (λ_Q traced: the actor loss always has its Q term).
 
 On a GPU one update at batch 256 is about half pass latency (experiments/NOTES.md), so S seeds
 in one vmapped program cost far less than S processes: on an H100, 3 seeds ran 1.51× one
@@ -41,7 +42,7 @@ from ac3_jax.train import (DemoArrays, Hyper, RunLog, Trainer, bar_postfix, next
                            precompile_async,
                            per_iteration, progress_step, start_schedules)
 
-MEMBER_FIELDS = ("seed", "run_dir", "agent.nstep")
+MEMBER_FIELDS = ("seed", "run_dir", "agent.nstep", "agent.lambda_q")
 """The config fields in which the runs of one vmapped program may differ."""
 
 
@@ -159,20 +160,34 @@ def train_seeds(cfg: TrainConfig, seeds: list[int], make_batch_env: Callable[[in
     return train_members(seed_configs(cfg, seeds, run_dirs), make_batch_env, demos, log)
 
 
+def member_hyper(cfgs: list[TrainConfig]) -> Hyper | None:
+    """The traced per-run values of these runs: n when their agent.nstep differ, λ_Q when their
+    agent.lambda_q differ (each an [S] array), None when neither does (the static config)."""
+    nsteps = [c.agent.nstep for c in cfgs]
+    lams = [c.agent.lambda_q for c in cfgs]
+    nstep = jnp.asarray(nsteps, jnp.int32) if len(set(nsteps)) > 1 else None
+    lambda_q = jnp.asarray(lams, jnp.float32) if len(set(lams)) > 1 else None
+    if nstep is None and lambda_q is None:
+        return None
+    return Hyper(nstep=nstep, lambda_q=lambda_q)
+
+
 def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
                   demos: DemoArrays, log: Callable[[str], None] = print) -> list[dict]:
     """Trains (or resumes, with ``resume``) these runs as one vmapped program; returns their
     summaries in order (each also written as that run's summary.json, config.json its own
     config). The configs may differ only in ``MEMBER_FIELDS`` (else ValueError naming the
     fields). Runs of one n use the config's static n (the seeds program of ``train_seeds``); runs
-    that differ in n take it as a traced ``Hyper`` over a window of agent.chunk_len steps."""
+    that differ in n take it as a traced ``Hyper`` over a window of agent.chunk_len steps, and
+    runs that differ in λ_Q take it traced too (``member_hyper``; with a traced λ_Q the actor
+    loss always computes its Q term, so a member with λ_Q = 0 logs ``actor/q_pi`` where its
+    single run would not)."""
     check_members(cfgs)
     for c in cfgs:
         validate(c)  # the trainer validates the first; n must fit each run's chunk
     cfg, S = cfgs[0], len(cfgs)
     trainer = Trainer(cfg, make_batch_env, demos)
-    nsteps = [c.agent.nstep for c in cfgs]
-    hyper = Hyper(nstep=jnp.asarray(nsteps, jnp.int32)) if len(set(nsteps)) > 1 else None
+    hyper = member_hyper(cfgs)
     runs = [RunLog(c) for c in cfgs]
     resume = _resume_decision(cfgs, runs)  # before the (slow) inits
     if cfg.video_episodes > 0:

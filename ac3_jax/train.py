@@ -100,10 +100,13 @@ class Hyper:
     a Hyper: the config's static values. Not saved in checkpoints (each run's config has them).
 
     nstep: int32 [] the n-step horizon n (1 <= n <= agent.chunk_len); the n-step window then has
-      the static length agent.chunk_len, masked to k < n (``replay.window_len``).
+      the static length agent.chunk_len, masked to k < n (``replay.window_len``). None: the
+      config's static n.
+    lambda_q: float32 [] the actor's λ_Q. None: the config's.
     """
 
-    nstep: jax.Array
+    nstep: jax.Array | None = None
+    lambda_q: jax.Array | None = None
 
 
 def float_keys(spec: dict) -> tuple[str, ...]:
@@ -270,7 +273,9 @@ class Trainer:
         """(n, n_max): the config's static n and window n, or hyper's traced n over a window of
         agent.chunk_len steps."""
         a = self.cfg.agent
-        return (a.nstep, a.nstep) if hyper is None else (hyper.nstep, a.chunk_len)
+        if hyper is None or hyper.nstep is None:
+            return a.nstep, a.nstep
+        return hyper.nstep, a.chunk_len
 
     def _tables(self, online, const, hyper: Hyper | None = None):
         """Draw tables for this iteration's update scan (the buffers do not change during it)."""
@@ -315,7 +320,8 @@ class Trainer:
         if self.cfg.method == "ac3" and self.cfg.agent.actor_batch == "success":
             actor_batch = self._sample(ts.online, const, k_a, tables, success_only=True,
                                        hyper=hyper)
-        agent, m = self.agent.update(ts.agent, batch, k_u, actor_batch)
+        agent, m = self.agent.update(ts.agent, batch, k_u, actor_batch,
+                                     lambda_q=None if hyper is None else hyper.lambda_q)
         m["batch/valid_frac"] = batch.valid.mean()
         m["batch/success_frac"] = jnp.logical_and(batch.valid, batch.success).mean()
         return ts.replace(agent=agent, key=key), (m, batch)

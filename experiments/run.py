@@ -13,10 +13,10 @@ other in this process, into ``<out-root>/<name>/<task>-<label>-s<seed>/`` (out-r
 seed — train as one vmapped program (``ac3_jax.multiseed.train_seeds``, the trainer's
 ``--seeds``: one jitted iteration for all seeds, one compile), into the same run folders, with
 the same markers, logs and summary as separate runs; under ``--jobs`` such a group is one
-worker. Variants whose overrides differ only in ``agent.nstep`` join one group too (n is then a
-traced per-run value, ``ac3_jax.multiseed.train_members`` through the trainer's
-``main_members``): the ``nC`` ablation trains as two programs, its four C = 16 variants (all
-seeds) in one and 4-4 in the other. Without the flag, runs go one after the other, each with its
+worker. Variants whose overrides differ only in ``agent.nstep`` and ``agent.lambda_q`` join one
+group too (n and λ_Q are then traced per-run values, ``ac3_jax.multiseed.train_members`` through
+the trainer's ``main_members``): the ``nC`` ablation trains as two programs, its four C = 16
+variants (all seeds) in one and 4-4 in the other; the ``lambda_q`` sweep as one. Without the flag, runs go one after the other, each with its
 own compile (see the compilation cache below).
 
 Re-running the same command skips every run whose ``summary.json`` exists (``--force`` deletes
@@ -309,7 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "one process (the trainer's --seeds): one compile, and on one GPU, where "
                         "an update is latency-bound, far less time than the seeds one by one "
                         "(H100: 3 seeds at 1.51x one seed's update rate); ablation variants that "
-                        "differ only in agent.nstep join one program (nC: two programs)")
+                        "differ only in agent.nstep / agent.lambda_q join one program (nC: two "
+                        "programs, lambda_q: one)")
     p.add_argument("--only", nargs="+", help=argparse.SUPPRESS)  # one worker's runs (--jobs)
     return p
 
@@ -518,7 +519,7 @@ def _attempt(items: list[tuple[RunSpec, Path, dict]], argv: list[str] | list[lis
     """One call of the trainer for these runs, recorded as an attempt in each run's marker (with
     its error, if it fails). ``argv``: the trainer's CLI flags (``main``: one run, or vmapped
     seeds through --seeds), or one single-run argv per item (``main_members``: runs that differ
-    in agent.nstep, vmapped; each marker records its run's own argv)."""
+    in agent.nstep or agent.lambda_q, vmapped; each marker records its run's own argv)."""
     from ac3_jax import train as train_mod
 
     per_run = bool(argv) and not isinstance(argv[0], str)
@@ -561,7 +562,7 @@ def run_one(sp: RunSpec, run_dir: Path, force: bool = False, log=print) -> str:
     return "resumed" if resume else "trained"
 
 
-VMAPPED_OVERRIDES = ("agent.nstep",)
+VMAPPED_OVERRIDES = ("agent.nstep", "agent.lambda_q")
 """Overrides that runs of one vmapped program may differ in (traced: ac3_jax.train.Hyper)."""
 
 
@@ -583,7 +584,7 @@ def run_group(specs: list[RunSpec], grid_dir: Path, force: bool = False, log=pri
     runs are skipped; the others train together when they start from the same checkpoint step
     (or none; a group split by interrupted checkpoints trains as one program per step), through
     the trainer's ``--seeds`` when they share a label, else its ``main_members`` (variants that
-    differ in agent.nstep). Fills and returns ``status`` {run folder: 'skipped' | 'trained' |
+    differ in agent.nstep or agent.lambda_q). Fills and returns ``status`` {run folder: 'skipped' | 'trained' |
     'resumed'}."""
     status = {} if status is None else status
     grid_dir = Path(grid_dir)

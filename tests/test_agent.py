@@ -38,8 +38,8 @@ def _batch(key) -> Batch:
     )
 
 
-def _agent(dtype="float32", **agent_kw):
-    cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=0.5, **agent_kw)
+def _agent(dtype="float32", lambda_q=0.5, **agent_kw):
+    cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=lambda_q, **agent_kw)
     net = NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, dtype=dtype)
     return Agent(A, "state", ("privileged", "proprio"), cfg, net)
 
@@ -99,6 +99,29 @@ def test_fused_and_sequential_updates_are_both_finite_and_change_params():
         for part in ("actor", "critic", "critic_target"):
             before, after = jax.tree.leaves(getattr(state, part)), jax.tree.leaves(getattr(new, part))
             assert any(not np.allclose(x, y) for x, y in zip(before, after)), part
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_traced_lambda_q_equals_the_static_one(fused):
+    """update(..., lambda_q=λ) with λ a traced scalar (one program for runs that differ in
+    agent.lambda_q) makes the update the config with λ_Q = λ makes, for λ = 0.5 (the config's)
+    and 2.0; and λ_Q changes the actor's step (else the test could not fail)."""
+    batch = _batch(jax.random.PRNGKey(7))
+    key = jax.random.PRNGKey(0)
+    agent = _agent(fused_update=fused)  # lambda_q = 0.5
+    state = agent.init(jax.random.PRNGKey(1), batch.obs)
+    traced = jax.jit(lambda st, lam: agent.update(st, batch, key, lambda_q=lam))
+    outs = {}
+    for lam in (0.5, 2.0):
+        ref_agent = _agent(fused_update=fused, lambda_q=lam)
+        ref, m_ref = jax.jit(ref_agent.update)(state, batch, key)
+        got, m = traced(state, jnp.float32(lam))
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(x, y, rtol=2e-5, atol=1e-7)
+        np.testing.assert_allclose(m["actor/loss"], m_ref["actor/loss"], rtol=1e-5)
+        outs[lam] = got
+    assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(outs[0.5].actor),
+                                                     jax.tree.leaves(outs[2.0].actor)))
 
 
 @pytest.mark.parametrize("obs_kind", ["state"])

@@ -373,6 +373,38 @@ def test_members_with_different_nstep_match_single_runs(setup, singles, nstep_gr
         _assert_leaves_close(_ckpt_leaves(ref_dir, target), _ckpt_leaves(grid_dir / f, target))
 
 
+def test_members_with_different_lambda_q_match_single_runs(setup, singles, tmp_path, target):
+    """Runs that differ in agent.lambda_q (and seed) train as one program with λ_Q traced; each
+    is train() with its own λ_Q: same rows and final state to float rounding, one compile."""
+    cfg, mk, demos = setup
+    s_dir, _ = singles
+    lam = cfg.agent.lambda_q * 10.0
+    a = dataclasses.replace(cfg, seed=0, run_dir=str(tmp_path / "lq_a"))
+    b = dataclasses.replace(cfg, seed=1, run_dir=str(tmp_path / "lq_b"),
+                            agent=dataclasses.replace(cfg.agent, lambda_q=lam))
+    sums = train_members([a, b], mk, demos, **QUIET)
+    assert [(r["retraces"], r["compiles"], r["vmapped_seeds"]) for r in sums] == [(1, 1, 2)] * 2
+    assert json.loads((tmp_path / "lq_b" / "config.json").read_text())["agent"]["lambda_q"] == lam
+    ref_b = dataclasses.replace(b, run_dir=str(tmp_path / "ref_b"))
+    train(ref_b, mk, demos, **QUIET)
+    for ref_dir, d in ((s_dir / "s0", tmp_path / "lq_a"), (tmp_path / "ref_b", tmp_path / "lq_b")):
+        _assert_rows_close(_rows(ref_dir), _rows(d))
+        _assert_leaves_close(_ckpt_leaves(ref_dir, target), _ckpt_leaves(d, target))
+    # λ_Q matters here: seed 1 with the default λ_Q (singles) ends elsewhere
+    la, lb = _ckpt_leaves(s_dir / "s1", target), _ckpt_leaves(tmp_path / "lq_b", target)
+    assert not all(np.allclose(x, y, rtol=1e-4, atol=1e-5) for x, y in zip(la, lb)
+                   if np.issubdtype(np.asarray(x).dtype, np.floating))
+
+
+def test_lambda_q_ablation_is_one_vmapped_program():
+    args = xrun.build_parser().parse_args(["--ablation", "lambda_q", "--seeds", "0", "1",
+                                           "--vmap-seeds"])
+    (group,) = xrun.group_specs(xrun.plan(args)[1])
+    assert [sp.folder for sp in group] == [f"saucepan_to_hob-ac3-lq{v}-s{s}"
+                                           for v in ("0.1", "1", "4", "16") for s in (0, 1)]
+    assert [sp.overrides["agent.lambda_q"] for sp in group[::2]] == [0.1, 1.0, 4.0, 16.0]
+
+
 def test_members_that_differ_in_another_field_are_refused(setup, tmp_path):
     cfg, mk, demos = setup
     a = dataclasses.replace(cfg, run_dir=str(tmp_path / "a"))
