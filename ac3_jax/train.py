@@ -781,8 +781,8 @@ def main_members(argvs: list[list[str]]) -> list[dict]:
     check_members(cfgs)  # before the task and demos are built
     env, make_batch_env, arrays = build_task(cfgs[0])
     print(f"task={cfgs[0].task} method={cfgs[0].method} obs={cfgs[0].obs} preset={cfgs[0].preset} "
-          f"device={jax.devices()[0].device_kind} demos={len(arrays.lengths)} runs (seed, nstep)="
-          f"{[(c.seed, c.agent.nstep) for c in cfgs]} (vmapped)")
+          f"device={jax.devices()[0].device_kind} demos={len(arrays.lengths)} runs (seed, nstep, "
+          f"lambda_q)={[(c.seed, c.agent.nstep, c.agent.lambda_q) for c in cfgs]} (vmapped)")
     summaries = train_members(cfgs, make_batch_env, arrays)
     print(json.dumps(summaries, indent=2))
     return summaries
