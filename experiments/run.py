@@ -16,8 +16,8 @@ the same markers, logs and summary as separate runs; under ``--jobs`` such a gro
 worker. Variants whose overrides differ only in ``agent.nstep`` and ``agent.lambda_q`` join one
 group too (n and λ_Q are then traced per-run values, ``ac3_jax.multiseed.train_members`` through
 the trainer's ``main_members``): the ``nC`` ablation trains as two programs, its four C = 16
-variants (all seeds) in one and 4-4 in the other; the ``lambda_q`` sweep as one. Without the flag, runs go one after the other, each with its
-own compile (see the compilation cache below).
+variants (all seeds) in one and 4-4 in the other; the ``lambda_q`` sweep as one. Without the
+flag, runs go one after the other, each with its own compile (see the compilation cache below).
 
 Re-running the same command skips every run whose ``summary.json`` exists (``--force`` deletes
 the run folder and trains it again); a run folder with checkpoints but no summary (interrupted)
@@ -584,8 +584,8 @@ def run_group(specs: list[RunSpec], grid_dir: Path, force: bool = False, log=pri
     runs are skipped; the others train together when they start from the same checkpoint step
     (or none; a group split by interrupted checkpoints trains as one program per step), through
     the trainer's ``--seeds`` when they share a label, else its ``main_members`` (variants that
-    differ in agent.nstep or agent.lambda_q). Fills and returns ``status`` {run folder: 'skipped' | 'trained' |
-    'resumed'}."""
+    differ in agent.nstep or agent.lambda_q). Fills and returns ``status`` {run folder:
+    'skipped' | 'trained' | 'resumed'}."""
     status = {} if status is None else status
     grid_dir = Path(grid_dir)
     if len(specs) == 1:
