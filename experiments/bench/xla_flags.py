@@ -15,6 +15,9 @@ Variants (``--variants``, default all):
                 was a split-K Triton GEMM plus a separate reduction kernel; without split-K the
                 reduction and the carry update can fuse into the GEMM's epilogue (one kernel
                 less per step, ~32 per update), at the price of fewer CTAs per GEMM
+  triton_any    Triton GEMMs for any dot (``--xla_gpu_triton_gemm_any``), so XLA may fuse a
+                forward GRU step's gate arithmetic into the next step's recurrent matmul
+  triton_only   the same with cuBLAS never chosen by the autotuner (``--xla_gpu_cublas_fallback=false``)
 Arguments after ``--`` go to ``train_throughput.py`` (default: ``--batch-sizes 256
 --no-iteration --updates 200 --repeats 3``). ``--timeout`` is per variant: a fresh GPU
 machine needs more than 75 s for one (env and demo store, env reset and update-scan compiles;
@@ -41,6 +44,10 @@ VARIANTS = {
     "while_graphs_min1": f"--xla_gpu_enable_command_buffer={_GRAPH_TYPES} --xla_gpu_graph_min_graph_size=1",
     "no_graphs": "--xla_gpu_enable_command_buffer=",
     "no_split_k": "--xla_gpu_enable_split_k_autotuning=false",
+    # Triton GEMMs for every dot: XLA may then fuse the GRU's gate arithmetic (the producer of
+    # the next step's h) into the recurrent matmul, one kernel per step instead of two.
+    "triton_any": "--xla_gpu_triton_gemm_any=true",
+    "triton_only": "--xla_gpu_triton_gemm_any=true --xla_gpu_cublas_fallback=false",
 }
 DEFAULT_BENCH_ARGS = ["--batch-sizes", "256", "--no-iteration", "--updates", "200", "--repeats", "3"]
 
