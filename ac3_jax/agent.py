@@ -120,9 +120,19 @@ class Agent:
             return networks.make_encoder(obs_kind, H, net_cfg.feature_dim, state_keys, dt,
                                          net_cfg.view_towers)
 
+        if net_cfg.encoder_sharing not in networks.ENCODER_SHARING:
+            raise ValueError(f"network.encoder_sharing must be one of {networks.ENCODER_SHARING}, "
+                             f"got {net_cfg.encoder_sharing!r}")
+        # One encoder for all networks (AC3 only; see NetworkConfig.encoder_sharing). Its
+        # parameters are the actor's "encoder" subtree, so acting is the plain actor.
+        self.shared_encoder = use_critic and net_cfg.encoder_sharing == "critic"
         self.actor_net = networks.ChunkActor(enc(), action_size, C, H, net_cfg.gru, dt, net_cfg.gru_impl)
+        self.encoder_net = enc()
+        self.actor_trunk_net = networks.ChunkActor(networks.PassFeatures(), action_size, C, H,
+                                                   net_cfg.gru, dt, net_cfg.gru_impl)
+        critic_enc = networks.PassFeatures if self.shared_encoder else enc
         self.critic_net = networks.TwinCritic(
-            lambda: networks.ChunkCritic(enc(), C, H, net_cfg.gru, dt, net_cfg.gru_impl)
+            lambda: networks.ChunkCritic(critic_enc(), C, H, net_cfg.gru, dt, net_cfg.gru_impl)
         )
         self.goal_net = networks.GoalNet(enc(), net_cfg.goal_dim, net_cfg.goal_latent == "unit")
 
@@ -144,14 +154,40 @@ class Agent:
         return self.actor_net.apply({"params": params}, obs)
 
     def critic_apply(self, params, obs: Obs, actions: jax.Array) -> jax.Array:
+        """Twin Q [2, N]. ``params``: ``critic_view(state)`` (with a shared encoder the critic
+        trunk and the encoder's parameters together; else the critic's own)."""
+        if self.shared_encoder:
+            return self.critic_feat_apply(params["critic"], self.encode(params["encoder"], obs), actions)
         return self.critic_net.apply({"params": params}, obs, actions)
+
+    def critic_view(self, state: AgentState, target: bool = False):
+        """The parameters ``critic_apply`` takes for the online (or target) twin critics."""
+        critic = state.critic_target if target else state.critic
+        return {"critic": critic, "encoder": state.actor["encoder"]} if self.shared_encoder else critic
+
+    # ---- shared-encoder pieces (network.encoder_sharing = "critic") ---------------------------
+    def encode(self, enc_params, obs: Obs) -> jax.Array:
+        """The encoder alone on the actor's "encoder" parameters: features [N, F]."""
+        return self.encoder_net.apply({"params": enc_params}, obs)
+
+    def actor_trunk_apply(self, trunk_params, feat: jax.Array) -> jax.Array:
+        """The actor after its encoder: chunks [N, C, A] from features. ``trunk_params``: the
+        actor's parameters without "encoder"."""
+        return self.actor_trunk_net.apply({"params": trunk_params}, {"feature": feat})
+
+    def critic_feat_apply(self, params, feat: jax.Array, actions: jax.Array) -> jax.Array:
+        """Shared-encoder twin critics on features: Q [2, N]."""
+        return self.critic_net.apply({"params": params}, {"feature": feat}, actions)
 
     # ---- state -------------------------------------------------------------------------------
     def init(self, key: jax.Array, example_obs: Obs) -> AgentState:
         k_a, k_c = jax.random.split(key)
         actor = self.actor_net.init(k_a, example_obs)["params"]
         dummy = jnp.zeros((1, self.cfg.chunk_len, self.action_size), jnp.float32)
-        if self.use_critic:
+        if self.shared_encoder:
+            feat = self.encode(actor["encoder"], example_obs)
+            critic = self.critic_net.init(k_c, {"feature": feat}, dummy)["params"]
+        elif self.use_critic:
             critic = self.critic_net.init(k_c, example_obs, dummy)["params"]
         else:
             critic = {}
@@ -173,6 +209,8 @@ class Agent:
         ``cfg.fused_update`` picks the fused (simultaneous) or the sequential (critic first)
         form; both compute the same losses. ``lambda_q``: a traced λ_Q in place of
         ``cfg.lambda_q`` (runs of one vmapped program that differ in it); None: the config's."""
+        if self.shared_encoder and not self.cfg.fused_update:
+            raise ValueError("network.encoder_sharing='critic' needs agent.fused_update=True")
         if self.use_critic and self.cfg.fused_update:
             return self._update_fused(state, batch, key, actor_batch, lambda_q)
         return self._update_sequential(state, batch, key, actor_batch, lambda_q)
@@ -187,6 +225,8 @@ class Agent:
         3. One forward/backward of the twin critics stacked with a stop-gradient copy of
            themselves: copy 0 scores the executed chunk (TD loss, parameter gradients), copy 1
            scores π(s) (actor's Q term: gradients reach π(s) only)."""
+        if self.shared_encoder:
+            return self._fused_grads_shared(state, batch, key, actor_batch, lambda_q)
         cfg = self.cfg
         lam_q = cfg.lambda_q if lambda_q is None else lambda_q
         ab = batch if actor_batch is None else actor_batch
@@ -213,6 +253,50 @@ class Agent:
         )
         (g_a,) = actor_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
         return g_c, g_a, metrics
+
+    def _fused_grads_shared(self, state: AgentState, batch, key: jax.Array, actor_batch=None,
+                            lambda_q: jax.Array | None = None):
+        """``fused_grads`` with one shared encoder E (parameters: the actor's "encoder").
+
+        The TD loss alone trains E: its features of the critic batch's s_t are the only ones
+        with a backward pass. E's features of the actor batch's s_t and of s_{t+n} are computed
+        forward only and enter the actor trunk, the actor's Q term and the target critics with
+        the gradient stopped. The actor's gradient is returned as one tree: the trunk's from the
+        actor loss, "encoder" from the TD loss (both applied by the actor's optimiser)."""
+        cfg = self.cfg
+        lam_q = cfg.lambda_q if lambda_q is None else lambda_q
+        ab = batch if actor_batch is None else actor_batch
+        n = ab.actions.shape[0]
+        enc_p = state.actor["encoder"]
+        trunk_p = {k: v for k, v in state.actor.items() if k != "encoder"}
+        sg = jax.lax.stop_gradient
+        f_c, enc_vjp = jax.vjp(lambda p: self.encode(p, batch.obs), enc_p)
+        if actor_batch is None:
+            f_ab, f_next = f_c, self.encode(enc_p, batch.next_obs)
+        else:
+            both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ab.obs, batch.next_obs)
+            f_both = self.encode(enc_p, both)
+            f_ab, f_next = f_both[:n], f_both[n:]
+        f_ab, f_next = sg(f_ab), sg(f_next)
+        pred_all, trunk_vjp = jax.vjp(
+            lambda p: self.actor_trunk_apply(p, jnp.concatenate([f_ab, f_next])), trunk_p)
+        pred, next_a = pred_all[:n], pred_all[n:]
+        y = losses.critic_target(lambda p, _obs, a: self.critic_feat_apply(p, f_next, a),
+                                 state.critic_target, next_a, batch, key, cfg)
+
+        def joint(critic_params, pred, f_c):
+            pair = jax.tree.map(lambda p: jnp.stack([p, sg(p)]), critic_params)
+            q = jax.vmap(self.critic_feat_apply)(
+                pair, jnp.stack([f_c, f_ab]), jnp.stack([batch.actions, pred]))
+            l_c, m_c = losses.td_loss(q[0], y, batch.valid)
+            l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q)
+            return l_c + l_a, {**m_c, **m_a}
+
+        (_, metrics), (g_c, g_pred, g_f) = jax.value_and_grad(
+            joint, argnums=(0, 1, 2), has_aux=True)(state.critic, pred, f_c)
+        (g_trunk,) = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+        (g_enc,) = enc_vjp(g_f)
+        return g_c, {**g_trunk, "encoder": g_enc}, metrics
 
     @staticmethod
     def _step(tx, grads, opt_state, params):
@@ -281,7 +365,7 @@ class Agent:
 
         def q_of(actions):
             # Samples are independent, so the gradient of the sum is each sample's own gradient.
-            return self.critic_apply(state.critic, batch.obs, actions).min(0).sum()
+            return self.critic_apply(self.critic_view(state), batch.obs, actions).min(0).sum()
 
         g = jax.grad(q_of)(batch.actions)  # [N, C, A] per-sample dQ/dA
         per = jnp.sqrt((g**2).sum(-1))  # [N, C]

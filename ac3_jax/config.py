@@ -46,6 +46,15 @@ class NetworkConfig:
     """Pixel encoder: the per-camera conv towers vmapped over the camera axis ("vmap": each conv
     becomes one grouped conv) or one ordinary conv per camera on its slice of the same stacked
     parameters ("loop"). Same parameters and outputs; which is faster is for the GPU to say."""
+    encoder_sharing: Literal["separate", "critic"] = "separate"
+    """AC3 only (chunk-wise BC has one network and trains its own encoder). "separate": actor,
+    each critic and each target critic own an encoder (5 encoders). "critic": one encoder,
+    stored in the actor's parameters (so acting and evaluation are unchanged) but trained by the
+    critics' TD loss alone; the actor trunk and the actor's Q term read its features with the
+    gradient stopped, and the target critics read its features of s_{t+n} (DrQ-v2's layout,
+    which CQN-AS, the base code of the paper's BiGym runs, also uses; the paper does not say).
+    With pixels the encoders are most of an update's FLOPs: shared, one update encodes each
+    image once and back-propagates through the critic batch only. Needs agent.fused_update."""
 
 
 @dataclass(frozen=True)
@@ -219,6 +228,10 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(cfg.network.dtype in ("float32", "bfloat16"), f"network.dtype={cfg.network.dtype!r}; allowed: 'float32', 'bfloat16'")
     need(cfg.network.view_towers in ("vmap", "loop"),
          f"network.view_towers={cfg.network.view_towers!r}; allowed: 'vmap', 'loop'")
+    need(cfg.network.encoder_sharing in ("separate", "critic"),
+         f"network.encoder_sharing={cfg.network.encoder_sharing!r}; allowed: 'separate', 'critic'")
+    need(not (cfg.method == "ac3" and cfg.network.encoder_sharing == "critic" and not a.fused_update),
+         "network.encoder_sharing='critic' needs agent.fused_update=True (the sequential update has no shared-encoder form)")
     need(cfg.network.gru_impl in ("autodiff", "custom"),
          f"network.gru_impl={cfg.network.gru_impl!r}; allowed: 'autodiff', 'custom'")
     need(cfg.network.goal_latent in ("raw", "unit"),

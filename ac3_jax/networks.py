@@ -169,6 +169,19 @@ class _ViewTowersLoop(nn.Module):
         return jnp.stack(outs, axis=1)
 
 
+class PassFeatures(nn.Module):
+    """The "encoder" of a network that is handed features, not observations: returns
+    ``obs["feature"]`` and owns no parameters (``network.encoder_sharing = "critic"``: the actor
+    trunk and the critics then read one shared encoder's output, see ``ac3_jax.agent``)."""
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        return obs["feature"]
+
+
+ENCODER_SHARING = ("separate", "critic")
+
+
 def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str],
                  dtype: Dtype = jnp.float32, view_towers: str = "vmap") -> nn.Module:
     if kind == "state":

@@ -88,6 +88,79 @@ def test_fused_gradients_with_own_actor_batch():
     assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(g_shared)))
 
 
+def _shared_agent(**agent_kw):
+    cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=0.5, **agent_kw)
+    net = NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, encoder_sharing="critic")
+    return Agent(A, "state", ("privileged", "proprio"), cfg, net)
+
+
+@pytest.mark.parametrize("own_actor_batch", [False, True])
+def test_shared_encoder_gradients_equal_their_definition(own_actor_batch):
+    """network.encoder_sharing='critic': the encoder (the actor's "encoder" parameters) gets the
+    TD loss's gradient only; the actor trunk gets the actor loss's gradient on the encoder's
+    features with the gradient stopped; the target critics read the online encoder's features
+    of s'. Reference: jax.grad of the two losses written out from these definitions."""
+    agent = _shared_agent(actor_batch="success" if own_actor_batch else "shared")
+    batch = _batch(jax.random.PRNGKey(8))
+    ab = _batch(jax.random.PRNGKey(9)).replace(success=jnp.ones((N,), bool)) if own_actor_batch else batch
+    state = agent.init(jax.random.PRNGKey(1), batch.obs)
+    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.9, state.critic))
+    # one encoder: the critics own none, the actor's tree is the separate agent's
+    assert "encoder" in state.actor
+    assert not any("encoder" in jax.tree_util.keystr(path)
+                   for path, _ in jax.tree_util.tree_leaves_with_path(state.critic))
+    sep = _agent().init(jax.random.PRNGKey(1), batch.obs)
+    assert jax.tree.structure(sep.actor) == jax.tree.structure(state.actor)
+    key, sg, cfg = jax.random.PRNGKey(2), jax.lax.stop_gradient, agent.cfg
+    trunk = {k: v for k, v in state.actor.items() if k != "encoder"}
+
+    def critic_loss(critic, enc):
+        f_next = sg(agent.encode(enc, batch.next_obs))
+        next_a = agent.actor_trunk_apply(trunk, f_next)
+        y = losses.critic_target(lambda p, _o, a: agent.critic_feat_apply(p, f_next, a),
+                                 state.critic_target, next_a, batch, key, cfg)
+        q = agent.critic_feat_apply(critic, agent.encode(enc, batch.obs), batch.actions)
+        return losses.td_loss(q, y, batch.valid)[0]
+
+    def actor_loss(trunk):
+        f = sg(agent.encode(state.actor["encoder"], ab.obs))
+        pred = agent.actor_trunk_apply(trunk, f)
+        q = agent.critic_feat_apply(state.critic, f, pred).min(0)
+        return losses.actor_objective(pred, q, ab, cfg, cfg.lambda_q)[0]
+
+    ref_c, ref_enc = jax.grad(critic_loss, argnums=(0, 1))(state.critic, state.actor["encoder"])
+    ref_trunk = jax.grad(actor_loss)(trunk)
+    g_c, g_a, m = jax.jit(agent.fused_grads)(state, batch, key, ab if own_actor_batch else None)
+    assert jax.tree.structure(g_a) == jax.tree.structure(state.actor)
+    for got, ref in ((g_c, ref_c), (g_a["encoder"], ref_enc),
+                     ({k: v for k, v in g_a.items() if k != "encoder"}, ref_trunk)):
+        assert jax.tree.structure(got) == jax.tree.structure(ref)
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+    assert any(float(jnp.abs(x).max()) > 0 for x in jax.tree.leaves(g_a["encoder"]))
+    np.testing.assert_allclose(m["critic/loss"], critic_loss(state.critic, state.actor["encoder"]), rtol=1e-5)
+    # critic_apply on critic_view(state) is the encoder followed by the critic trunk
+    q = agent.critic_apply(agent.critic_view(state), batch.obs, batch.actions)
+    q_ref = agent.critic_feat_apply(state.critic, agent.encode(state.actor["encoder"], batch.obs), batch.actions)
+    np.testing.assert_allclose(q, q_ref, rtol=1e-6)
+    # one update moves actor (encoder included), critic and target, and stays finite
+    new, m = jax.jit(agent.update)(state, batch, key, ab if own_actor_batch else None)
+    assert all(np.isfinite(float(v)) for v in m.values())
+    for before, after in ((state.actor["encoder"], new.actor["encoder"]), (state.actor["head"], new.actor["head"]),
+                          (state.critic, new.critic), (state.critic_target, new.critic_target)):
+        assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
+
+
+def test_shared_encoder_needs_the_fused_update():
+    from ac3_jax.config import TrainConfig, validate
+    net = dataclasses.replace(NetworkConfig(), encoder_sharing="critic")
+    with pytest.raises(ValueError, match="fused_update"):
+        validate(TrainConfig(network=net, agent=AgentConfig(fused_update=False)))
+    validate(TrainConfig(network=net, method="bc", agent=AgentConfig(fused_update=False)))  # BC: no critic
+    with pytest.raises(ValueError, match="network.encoder_sharing"):
+        validate(TrainConfig(network=dataclasses.replace(NetworkConfig(), encoder_sharing="actor")))
+
+
 def test_fused_and_sequential_updates_are_both_finite_and_change_params():
     batch = _batch(jax.random.PRNGKey(3))
     for fused in (True, False):

@@ -188,9 +188,11 @@ def test_make_train_smoke(tmp_path):
     assert any((run_dir / "tb").iterdir())
 
 
-def test_pixel_training_smoke(tmp_path):
+@pytest.mark.parametrize("sharing", ["separate", "critic"])
+def test_pixel_training_smoke(tmp_path, sharing):
     """Pixel mode end to end on the probe's 8×8 camera: frame stacking at acting and sampling
-    time, RandomShift, the multi-view CNN in actor, critics and goal net; finite metrics."""
+    time, RandomShift, the multi-view CNN in actor, critics and goal net (or one CNN for actor
+    and critics, network.encoder_sharing='critic'); finite metrics."""
     from envs.core import BatchEnv
     from envs.demo_store import _probe_demos, to_padded_arrays
     from envs.tasks.probe import ProbeCountdown
@@ -200,14 +202,22 @@ def test_pixel_training_smoke(tmp_path):
     demos = DemoArrays(**to_padded_arrays(_probe_demos(2, 0, {"length": 6, "obs": "pixels"})))
     assert demos.obs["pixels"].dtype == np.uint8 and demos.obs["pixels"].shape[2:] == (1, 8, 8, 3)
     cfg = tiny_config(tmp_path, obs="pixels", frame_stack=3, augment_pad=1, total_env_steps=16)
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, encoder_sharing=sharing))
     tr = Trainer(cfg, lambda n: BatchEnv(env, n), demos)
     ts, const, _ = tr.init(jax.random.PRNGKey(0))
     # The actor's first conv sees 3 frames x 3 colours.
     assert ts.agent.actor["encoder"]["views"]["conv0"]["kernel"].shape[-2] == 9
+    critic_has_cnn = any("views" in jax.tree_util.keystr(p) for p, _ in
+                         jax.tree_util.tree_leaves_with_path(ts.agent.critic))
+    assert critic_has_cnn == (sharing == "separate")
+    enc0 = jax.device_get(ts.agent.actor["encoder"])  # the iteration donates ts
     for _ in range(2):
         ts, m = tr.iteration(ts, const)
     assert tr.compile_count == 1
     assert all(np.isfinite(np.asarray(v)).all() for v in m.values())
+    # the encoder trains in both layouts (shared: from the TD loss)
+    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(enc0),
+                                                     jax.tree.leaves(ts.agent.actor["encoder"])))
     ev = tr.evaluate(ts, const, jax.random.PRNGKey(1))
     assert float(ev["eval/success_rate"]) == 1.0  # every probe episode succeeds
 

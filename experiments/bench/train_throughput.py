@@ -90,7 +90,7 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
 
 
 VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "network.gru_impl": ("autodiff", "custom"),
-                   "network.view_towers": ("vmap", "loop")}
+                   "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic")}
 
 
 def parse_variant(v: str) -> tuple[str, bool, dict]:
@@ -178,6 +178,7 @@ def main():
                        "options": {f"{g}.{k}": v for g in ("agent", "network") for k, v in extra[g].items()},
                        "gru_impl": cfg.network.gru_impl, "flat_optimizer": cfg.agent.flat_optimizer,
                        "obs": cfg.obs, "view_towers": cfg.network.view_towers,
+                       "encoder_sharing": cfg.network.encoder_sharing,
                        "vmapped_seeds": S, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
                        "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs * S}
                 print(json.dumps(row), flush=True)

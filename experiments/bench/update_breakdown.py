@@ -129,6 +129,8 @@ def pieces(agent: Agent, state, batch: Batch, key):
     out = {"actor_fwd": actor_fwd, "target_fwd": target_fwd, "critic_fwd": critic_fwd,
            "critic_fwd_bwd": critic_fwd_bwd, "actor_fwd_bwd": actor_fwd_bwd,
            "optimizers": optimizers, "agent_update": agent_update}
+    if agent.shared_encoder:  # the critic pieces above are the separate-encoder layout's
+        out = {"optimizers": optimizers, "agent_update": agent_update}
     if "pixels" in batch.obs:
         enc = agent.actor_net.encoder
         enc_params = state.actor["encoder"]

@@ -2,21 +2,23 @@
 # One device call for the pixel update's cost (issue 4/5: AC3 from pixels trained at ~24
 # updates/s, ≈ 40 ms per update, on an H200 in results/pix_2026-12-16): each piece of the update
 # with the paper_pixels encoder on synthetic images (encoder forward/backward, RandomShift, the
-# actor and critic passes), for the vmapped and the per-camera-loop conv towers; then the
-# trainer's own pixel update (frame-stack gathers and augmentation included) for both. Needs
+# actor and critic passes), for the vmapped and the per-camera-loop conv towers, and the whole
+# update with one shared encoder (network.encoder_sharing=critic); then the trainer's own pixel
+# update (frame-stack gathers and augmentation included), separate and shared encoders. Needs
 # demos/saucepan_to_hob-2e435d9a.npz in the snapshot for step 2.
 # Usage (on the device, after the PREFIX line): experiments/device/pixel_rate.sh
 set -u
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
-v1="bfloat16:fused"
-v2="bfloat16:fused:network.view_towers=loop"
+v1="bfloat16:fused:network.encoder_sharing=separate"
+v2="bfloat16:fused:network.encoder_sharing=separate,network.view_towers=loop"
+v3="bfloat16:fused:network.encoder_sharing=critic"
 timeout "${AC3_T1:-240}" python3 experiments/bench/update_breakdown.py --obs pixels --reps 20 \
-  --variants "$v1" "$v2" --out "$OUT/update_breakdown_pixels.json"
+  --variants "$v1" "$v2" "$v3" --out "$OUT/update_breakdown_pixels.json"
 echo "update_breakdown rc=$?"
 timeout "${AC3_T2:-240}" python3 experiments/bench/train_throughput.py --preset paper_pixels \
   --env-options '{"image_size": 84, "obs": "pixels"}' --batch-sizes 256 --no-iteration \
-  --updates 20 --repeats 2 --variants "$v1" "$v2" --out "$OUT/train_throughput_pixels.json"
+  --updates 20 --repeats 2 --variants "$v1" "$v3" --out "$OUT/train_throughput_pixels.json"
 echo "train_throughput rc=$?"
 ls -la "$OUT"

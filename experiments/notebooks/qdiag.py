@@ -332,12 +332,12 @@ class CriticProbe:
         self.N, _, self.A = self.pi.shape
 
     def q(self, actions: np.ndarray, nobs=None) -> np.ndarray:
-        return np.asarray(self._q(self.ts.agent.critic, self.nobs if nobs is None else nobs,
+        return np.asarray(self._q(self.tr.agent.critic_view(self.ts.agent), self.nobs if nobs is None else nobs,
                                   np.asarray(actions, np.float32)))
 
     def grad(self, actions: np.ndarray) -> np.ndarray:
         """dQ/dA [N, C, A] (min over the twins, per state)."""
-        return np.asarray(self._g(np.asarray(actions, np.float32), self.ts.agent.critic, self.nobs))
+        return np.asarray(self._g(np.asarray(actions, np.float32), self.tr.agent.critic_view(self.ts.agent), self.nobs))
 
     def perturbation_curves(self, eps: np.ndarray, num_dirs: int = 4, seed: int = 0) -> dict:
         """Q(s, clip(π(s) + ε·u, −1, 1)) − Q(s, π(s)) for a random direction u of unit Frobenius
