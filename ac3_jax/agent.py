@@ -180,7 +180,10 @@ class Agent:
         return self.critic_net.apply({"params": params}, {"feature": feat}, actions)
 
     # ---- state -------------------------------------------------------------------------------
-    def init(self, key: jax.Array, example_obs: Obs) -> AgentState:
+    def init_params(self, key: jax.Array, example_obs: Obs):
+        """(actor, critic) parameters. ``init`` runs it op by op (in a test process those small
+        executables are cached across tests); jit it where one program compiles faster (a pixel
+        agent's few hundred initialiser ops: ``experiments/bench/update_breakdown.py``)."""
         k_a, k_c = jax.random.split(key)
         actor = self.actor_net.init(k_a, example_obs)["params"]
         dummy = jnp.zeros((1, self.cfg.chunk_len, self.action_size), jnp.float32)
@@ -191,6 +194,11 @@ class Agent:
             critic = self.critic_net.init(k_c, example_obs, dummy)["params"]
         else:
             critic = {}
+        return actor, critic
+
+    def init(self, key: jax.Array, example_obs: Obs, params=None) -> AgentState:
+        """The agent's state; ``params``: (actor, critic) from ``init_params`` if already made."""
+        actor, critic = self.init_params(key, example_obs) if params is None else params
         return AgentState(
             actor=actor,
             critic=critic,

@@ -83,14 +83,15 @@ def test_update_breakdown_pixels_and_view_tower_option(tmp_path):
     cmd = [sys.executable, str(ROOT / "experiments/bench/update_breakdown.py"), "--small", "--obs", "pixels",
            "--image-size", "16", "--batch-size", "4", "--reps", "2", "--repeats", "1",
            "--pieces", "encoder_fwd", "random_shift",
-           "--variants", "bfloat16:fused", "bfloat16:fused:network.view_towers=loop", "--out", str(out)]
+           "--variants", "bfloat16:fused:network.view_towers=loop", "--out", str(out)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
                        env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     res = json.loads(out.read_text())
     assert res["obs"] == "pixels"
     rows = res["rows"]
+    # one variant (the vmapped towers' pieces cost the same to check; test_networks compares
+    # the two tower forms)
     assert [(r["variant"].split(":")[-1], r["piece"]) for r in rows] == [
-        ("fused", "encoder_fwd"), ("fused", "random_shift"),
         ("network.view_towers=loop", "encoder_fwd"), ("network.view_towers=loop", "random_shift")]
     assert all(r["ms"] > 0 and r["kernels"] > 0 for r in rows)
