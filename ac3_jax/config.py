@@ -54,7 +54,9 @@ class NetworkConfig:
     gradient stopped, and the target critics read its features of s_{t+n} (DrQ-v2's layout,
     which CQN-AS, the base code of the paper's BiGym runs, also uses; the paper does not say).
     With pixels the encoders are most of an update's FLOPs: shared, one update encodes each
-    image once and back-propagates through the critic batch only. Needs agent.fused_update."""
+    image once and back-propagates through the critic batch only. Needs agent.fused_update.
+    The actor's optimiser applies the encoder's TD gradient, so with agent.max_grad_norm > 0 the
+    actor's clip covers it too (off by default)."""
 
 
 @dataclass(frozen=True)
