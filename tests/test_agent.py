@@ -38,9 +38,10 @@ def _batch(key) -> Batch:
     )
 
 
-def _agent(dtype="float32", lambda_q=0.5, **agent_kw):
+def _agent(dtype="float32", lambda_q=0.5, encoder_sharing="separate", **agent_kw):
     cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=lambda_q, **agent_kw)
-    net = NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, dtype=dtype)
+    net = NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, dtype=dtype,
+                        encoder_sharing=encoder_sharing)
     return Agent(A, "state", ("privileged", "proprio"), cfg, net)
 
 
@@ -88,19 +89,13 @@ def test_fused_gradients_with_own_actor_batch():
     assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(g_shared)))
 
 
-def _shared_agent(**agent_kw):
-    cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=0.5, **agent_kw)
-    net = NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, encoder_sharing="critic")
-    return Agent(A, "state", ("privileged", "proprio"), cfg, net)
-
-
 @pytest.mark.parametrize("own_actor_batch", [False, True])
 def test_shared_encoder_gradients_equal_their_definition(own_actor_batch):
     """network.encoder_sharing='critic': the encoder (the actor's "encoder" parameters) gets the
     TD loss's gradient only; the actor trunk gets the actor loss's gradient on the encoder's
     features with the gradient stopped; the target critics read the online encoder's features
     of s'. Reference: jax.grad of the two losses written out from these definitions."""
-    agent = _shared_agent(actor_batch="success" if own_actor_batch else "shared")
+    agent = _agent(encoder_sharing="critic", actor_batch="success" if own_actor_batch else "shared")
     batch = _batch(jax.random.PRNGKey(8))
     ab = _batch(jax.random.PRNGKey(9)).replace(success=jnp.ones((N,), bool)) if own_actor_batch else batch
     state = agent.init(jax.random.PRNGKey(1), batch.obs)
