@@ -91,14 +91,21 @@ class Checkpointer:
                 "(different task, shapes or code version); refusing to restore"
             )
         leaves, treedef = jax.tree.flatten(target)
-        abstract = {f"{i:06d}": jax.ShapeDtypeStruct(np.shape(l), l.dtype)
+        # Restored as NumPy, then put on the default device uncommitted (one device_put of the
+        # whole list: no per-leaf program, unlike jnp.asarray), like the arrays a fresh init
+        # returns. Orbax's own device restore gives committed arrays, and jit lowers
+        # committed arguments with explicit shardings: a different program, so every resumed run
+        # compiled its iteration again (25-45 s per shape on the GPU; seen on CPU as a second
+        # persistent-cache entry, tests/test_device_scripts.py).
+        abstract = {f"{i:06d}": np.empty(np.shape(l), l.dtype)
                     for i, l in enumerate(leaves) if np.size(l) > 0}
         try:
             restored = self.manager.restore(
                 step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
             )["state"]
-            new_leaves = [restored[f"{i:06d}"] if np.size(l) > 0 else jnp.zeros(np.shape(l), l.dtype)
-                          for i, l in enumerate(leaves)]
+            host = [restored[f"{i:06d}"] if np.size(l) > 0 else np.zeros(np.shape(l), l.dtype)
+                    for i, l in enumerate(leaves)]
+            new_leaves = jax.device_put(host)
         except Exception as e:  # noqa: BLE001
             raise CheckpointError(f"checkpoint {self.directory}/{step} is corrupt or incomplete: {e}") from e
         for a, b in zip(new_leaves, leaves):

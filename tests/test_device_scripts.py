@@ -42,48 +42,39 @@ def _run_grid(code: Path, name: str, out: Path, cache: Path, seed: Path | None =
 
 @pytest.mark.skipif(shutil.which("bash") is None or shutil.which("timeout") is None,
                     reason="needs bash and coreutils timeout")
-def test_run_grid_packs_grid_and_reuses_compile_cache(tmp_path):
+def test_run_grid_packs_continues_and_reuses_compile_cache(tmp_path):
+    """Two calls on one grid, as on the device. The first packs the grid (without checkpoints)
+    and the compile cache; its run is stopped by max_wall_s. The second comes on a "fresh
+    machine" (empty cache dir at the same path, seeded from the returned tarball) with --extend:
+    it resumes the run from the grid kept outside the code (AC3_GRID_ROOT), compiles nothing
+    new, and its tarball holds both attempts' summaries. (One test instead of two: each
+    grid call costs ~40 s of CPU here.)"""
     code = _copy_code(tmp_path / "code")
-    cache = tmp_path / "cache"  # the same path both times: JAX's cache keys include it
-
-    out1 = tmp_path / "out1"
-    r = _run_grid(code, "g1", out1, cache)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert sorted(p.name for p in out1.iterdir()) == ["g1.tgz", "jaxcache.tgz"]
-    with tarfile.open(out1 / "g1.tgz") as t:
-        names = t.getnames()
-    assert "g1/summary.json" in names and "g1/probe_countdown-ac3-s0/eval.csv" in names
-    assert not any("/checkpoints" in n for n in names)  # the training state stays behind
-    assert (code / "experiments/results/g1/probe_countdown-ac3-s0/checkpoints").is_dir()
-    entries = {p.name for p in cache.iterdir()}
-    assert any(n.startswith("jit__iteration_impl") for n in entries)
-
-    # A fresh machine: empty cache dir at the same path, seeded from the returned tarball.
-    shutil.rmtree(cache)
-    out2 = tmp_path / "out2"
-    r = _run_grid(code, "g2", out2, cache, seed=out1 / "jaxcache.tgz")
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert "compile cache seeded" in r.stdout
-    assert {p.name for p in cache.iterdir()} == entries  # every compile hit the cache
-
-
-@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("timeout") is None,
-                    reason="needs bash and coreutils timeout")
-def test_run_grid_continues_a_stopped_run_in_a_second_call(tmp_path):
-    """AC3_GRID_ROOT outside the code (which the device replaces on every call) + --extend:
-    the second call resumes the run that max_wall_s stopped, and its tarball holds both
-    attempts' summaries."""
-    code = _copy_code(tmp_path / "code")
-    root, cache = tmp_path / "grids", tmp_path / "cache"
+    root, cache = tmp_path / "grids", tmp_path / "cache"  # same cache path both times: JAX's keys include it
     stop = ("--set", "reward.shaping=none", "--set", "max_wall_s=0.001")
-    r = _run_grid(code, "long", tmp_path / "o1", cache, extra=stop, grid_root=root)
+
+    out1 = tmp_path / "o1"
+    r = _run_grid(code, "long", out1, cache, extra=stop, grid_root=root)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert sorted(p.name for p in out1.iterdir()) == ["jaxcache.tgz", "long.tgz"]
+    with tarfile.open(out1 / "long.tgz") as t:
+        names = t.getnames()
+    assert "long/summary.json" in names and "long/probe_countdown-ac3-s0/eval.csv" in names
+    assert not any("/checkpoints" in n for n in names)  # the training state stays behind
     run = root / "long" / "probe_countdown-ac3-s0"
     assert (run / "checkpoints").is_dir() and not (code / "experiments/results/long").exists()
     steps1 = json.loads((run / "summary.json").read_text())["env_steps"]
-    r = _run_grid(code, "long", tmp_path / "o2", cache, extra=(*stop, "--extend"), grid_root=root)
+    entries = {p.name for p in cache.iterdir()}
+    assert any(n.startswith("jit__iteration_impl") for n in entries)
+
+    shutil.rmtree(cache)
+    out2 = tmp_path / "o2"
+    r = _run_grid(code, "long", out2, cache, seed=out1 / "jaxcache.tgz",
+                  extra=(*stop, "--extend"), grid_root=root)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    with tarfile.open(tmp_path / "o2" / "long.tgz") as t:
+    assert "compile cache seeded" in r.stdout
+    assert {p.name for p in cache.iterdir()} == entries  # every compile hit the cache
+    with tarfile.open(out2 / "long.tgz") as t:
         names = set(t.getnames())
         summary = json.loads(t.extractfile("long/probe_countdown-ac3-s0/summary.json").read())
     assert "long/probe_countdown-ac3-s0/summary.attempt1.json" in names

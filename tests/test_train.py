@@ -112,6 +112,27 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
         train(raw, mk, demos)
 
 
+def test_restored_state_runs_the_same_compiled_iteration(probe, tmp_path):
+    """A restored state is a like-for-like argument of the jitted iteration: same avals and
+    shardings as a fresh init, so a resumed run compiles nothing new. (Orbax's own device
+    restore returns committed arrays; jit lowers those with explicit shardings, a different
+    program, and every resumed run compiled its iteration again.)"""
+    env, mk, demos = probe
+    tr = Trainer(tiny_config(tmp_path), mk, demos)
+    ts, const, _ = tr.init(jax.random.PRNGKey(0))
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(1, (ts, const), {})
+    (ts2, const2), _ = ck.restore((ts, const))
+    assert tr._iteration.lower(ts2, const2).as_text() == tr._iteration.lower(ts, const).as_text()
+    ts, m = tr.iteration(ts, const)
+    ts2, m2 = tr.iteration(ts2, const2)
+    jax.block_until_ready((m, m2))
+    assert tr.compile_count == 1
+    for a, b in zip(jax.tree.leaves(m), jax.tree.leaves(m2)):  # and it computes the same thing
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ck.close()
+
+
 def test_corrupt_checkpoint_refused(probe, tmp_path):
     env, mk, demos = probe
     cfg = tiny_config(tmp_path, total_env_steps=16, checkpoint_every=16)
