@@ -95,8 +95,8 @@ class Checkpointer:
         # whole list: no per-leaf program, unlike jnp.asarray), like the arrays a fresh init
         # returns. Orbax's own device restore gives committed arrays, and jit lowers
         # committed arguments with explicit shardings: a different program, so every resumed run
-        # compiled its iteration again (25-45 s per shape on the GPU; seen on CPU as a second
-        # persistent-cache entry, tests/test_device_scripts.py).
+        # compiled its iteration again (seen on CPU as a second persistent-cache entry,
+        # tests/test_device_scripts.py; experiments/NOTES.md, session 11).
         abstract = {f"{i:06d}": np.empty(np.shape(l), l.dtype)
                     for i, l in enumerate(leaves) if np.size(l) > 0}
         try:

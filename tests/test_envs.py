@@ -99,7 +99,7 @@ def test_reset_randomisation_ranges(reach, pan):
 # BatchEnv delayed auto-reset
 # ------------------------------------------------------------------------------------------------
 def test_batch_env_delayed_autoreset(reach):
-    env = reach[0]
+    env, reset, _ = reach
     benv = BatchEnv(env, 2)
     bstep = jax.jit(benv.step)
     s = jax.jit(benv.reset)(jax.random.key(0))
@@ -117,7 +117,7 @@ def test_batch_env_delayed_autoreset(reach):
     assert int(s2.step[1]) == 2
     assert not np.any(np.asarray(info2.done))
     fresh_key = jax.random.split(s1.key[0])[1]
-    fresh = env.reset(fresh_key)
+    fresh = reset(fresh_key)  # the fixture's jitted reset: an eager MJX reset runs op by op (~30 s)
     np.testing.assert_allclose(s2.obs["privileged"][0], fresh.obs["privileged"], atol=1e-6)
 
 

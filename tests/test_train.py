@@ -137,22 +137,20 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
     env, mk, demos = probe
     cfg = tiny_config(tmp_path, total_env_steps=16, checkpoint_every=16)
     train(cfg, mk, demos, log=lambda s: None)
+    # A checkpoint of a different structure (another chunk length) is refused.
+    bad = dataclasses.replace(cfg, resume=True, agent=AgentConfig(batch_size=8, chunk_len=3, nstep=2))
+    with pytest.raises(CheckpointError, match="does not match"):
+        train(bad, mk, demos)
+    # Damage every data file of the saved state: refused too.
     ck_dir = Path(cfg.run_dir) / "checkpoints" / "16"
-    # Damage every data file of the saved state.
     n = 0
     for p in (ck_dir / "state").rglob("*"):
         if p.is_file():
             p.write_bytes(b"\x00garbage")
             n += 1
     assert n > 0
-    with pytest.raises(CheckpointError):
+    with pytest.raises(CheckpointError, match="corrupt or incomplete"):
         train(dataclasses.replace(cfg, resume=True), mk, demos)
-    # A checkpoint of a different structure (another chunk length) is refused too.
-    other = tiny_config(tmp_path / "o", total_env_steps=16, checkpoint_every=16)
-    train(other, mk, demos, log=lambda s: None)
-    bad = dataclasses.replace(other, resume=True, agent=AgentConfig(batch_size=8, chunk_len=3, nstep=2))
-    with pytest.raises(CheckpointError, match="does not match"):
-        train(bad, mk, demos)
 
 
 @pytest.mark.parametrize(
