@@ -232,7 +232,9 @@ class Agent:
         2. y from the target twin critics at (s', π(s') + ε).
         3. One forward/backward of the twin critics stacked with a stop-gradient copy of
            themselves: copy 0 scores the executed chunk (TD loss, parameter gradients), copy 1
-           scores π(s) (actor's Q term: gradients reach π(s) only)."""
+           scores π(s) (actor's Q term: gradients reach π(s) only).
+        With ``cfg.target_in_joint_pass`` step 2 is copy 2 of step 3's pass (the target twins,
+        gradient stopped), so the target costs no chained GRU forward of its own."""
         if self.shared_encoder:
             return self._fused_grads_shared(state, batch, key, actor_batch, lambda_q)
         cfg = self.cfg
@@ -242,17 +244,29 @@ class Agent:
         obs_all = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ab.obs, batch.next_obs)
         pred_all, actor_vjp = jax.vjp(lambda p: self.actor_apply(p, obs_all), state.actor)
         pred, next_a = pred_all[:n], pred_all[n:]
-        y = losses.critic_target(self.critic_apply, state.critic_target, next_a, batch, key, cfg)
+        sg = jax.lax.stop_gradient
+        merged = cfg.target_in_joint_pass
+        if merged:  # the target twins become copy 2 of the joint pass
+            next_a = losses.smoothed_target_actions(next_a, key, cfg)
+        else:
+            y = losses.critic_target(self.critic_apply, state.critic_target, next_a, batch, key, cfg)
 
         def joint(critic_params, pred):
-            pair = jax.tree.map(lambda p: jnp.stack([p, jax.lax.stop_gradient(p)]), critic_params)
-            acts = jnp.stack([batch.actions, pred])
-            if actor_batch is None:  # both copies score the same states
-                q = jax.vmap(self.critic_apply, in_axes=(0, None, 0))(pair, batch.obs, acts)
+            copies = [critic_params, jax.tree.map(sg, critic_params)]
+            obs = [batch.obs, ab.obs]
+            acts = [batch.actions, pred]
+            if merged:
+                copies.append(jax.tree.map(sg, state.critic_target))
+                obs.append(batch.next_obs)
+                acts.append(next_a)
+            stacked = jax.tree.map(lambda *p: jnp.stack(p), *copies)
+            if actor_batch is None and not merged:  # both copies score the same states
+                q = jax.vmap(self.critic_apply, in_axes=(0, None, 0))(stacked, batch.obs, jnp.stack(acts))
             else:
-                obs2 = jax.tree.map(lambda a, b: jnp.stack([a, b]), batch.obs, ab.obs)
-                q = jax.vmap(self.critic_apply)(pair, obs2, acts)  # [2 copies, 2 twins, N]
-            l_c, m_c = losses.td_loss(q[0], y, batch.valid)
+                obs_k = jax.tree.map(lambda *o: jnp.stack(o), *obs)
+                q = jax.vmap(self.critic_apply)(stacked, obs_k, jnp.stack(acts))  # [copies, 2 twins, N]
+            y_ = losses.target_from_next_q(sg(q[2]).min(0), batch, cfg) if merged else y
+            l_c, m_c = losses.td_loss(q[0], y_, batch.valid)
             l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q)
             return l_c + l_a, {**m_c, **m_a}
 
@@ -289,14 +303,23 @@ class Agent:
         pred_all, trunk_vjp = jax.vjp(
             lambda p: self.actor_trunk_apply(p, jnp.concatenate([f_ab, f_next])), trunk_p)
         pred, next_a = pred_all[:n], pred_all[n:]
-        y = losses.critic_target(lambda p, _obs, a: self.critic_feat_apply(p, f_next, a),
-                                 state.critic_target, next_a, batch, key, cfg)
+        merged = cfg.target_in_joint_pass
+        if merged:  # the target twins become copy 2 of the joint pass
+            next_a = losses.smoothed_target_actions(next_a, key, cfg)
+        else:
+            y = losses.critic_target(lambda p, _obs, a: self.critic_feat_apply(p, f_next, a),
+                                     state.critic_target, next_a, batch, key, cfg)
 
         def joint(critic_params, pred, f_c):
-            pair = jax.tree.map(lambda p: jnp.stack([p, sg(p)]), critic_params)
-            q = jax.vmap(self.critic_feat_apply)(
-                pair, jnp.stack([f_c, f_ab]), jnp.stack([batch.actions, pred]))
-            l_c, m_c = losses.td_loss(q[0], y, batch.valid)
+            copies, feats, acts = [critic_params, jax.tree.map(sg, critic_params)], [f_c, f_ab], [batch.actions, pred]
+            if merged:
+                copies.append(jax.tree.map(sg, state.critic_target))
+                feats.append(f_next)
+                acts.append(next_a)
+            stacked = jax.tree.map(lambda *p: jnp.stack(p), *copies)
+            q = jax.vmap(self.critic_feat_apply)(stacked, jnp.stack(feats), jnp.stack(acts))
+            y_ = losses.target_from_next_q(sg(q[2]).min(0), batch, cfg) if merged else y
+            l_c, m_c = losses.td_loss(q[0], y_, batch.valid)
             l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q)
             return l_c + l_a, {**m_c, **m_a}
 

@@ -102,6 +102,11 @@ class AgentConfig:
     from the critic *before* this update's critic step (simultaneous updates). False: the
     sequential order (critic step, then the actor against the updated critic), 8 instead of 4
     chained GRU passes. The paper leaves the order open."""
+    target_in_joint_pass: bool = False
+    """With ``fused_update``: the target twin critics at (s', π(s') + ε) run as a third copy of
+    the joint critic forward (stacked with the online twins' two copies) instead of a pass of
+    their own before it: one chained GRU forward fewer per update, the same y (gradient stopped)
+    and the same gradients. The backward pass then also carries the (zero-cotangent) target copy."""
     flat_optimizer: bool = False
     """Run each optimiser (and the global-norm clip) on all parameters raveled into one vector
     (``optax.flatten``): the same AdamW arithmetic in a few large kernels instead of a few per
@@ -234,6 +239,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          f"network.encoder_sharing={cfg.network.encoder_sharing!r}; allowed: 'separate', 'critic'")
     need(not (cfg.method == "ac3" and cfg.network.encoder_sharing == "critic" and not a.fused_update),
          "network.encoder_sharing='critic' needs agent.fused_update=True (the sequential update has no shared-encoder form)")
+    need(not (a.target_in_joint_pass and not a.fused_update),
+         "agent.target_in_joint_pass=True needs agent.fused_update=True (the sequential update has no joint critic pass)")
     need(cfg.network.gru_impl in ("autodiff", "custom"),
          f"network.gru_impl={cfg.network.gru_impl!r}; allowed: 'autodiff', 'custom'")
     need(cfg.network.goal_latent in ("raw", "unit"),

@@ -30,13 +30,23 @@ def critic_target(critic_apply: CriticApply, target_params, next_a: jax.Array, b
     """y_t = Σ_{k<n'} γ^k r'_{t+k} + γ^{n'}·[no termination]·min_i Q_φ'i(s_{t+n'}, π(s_{t+n'}) + ε),
     ε = clip(N(0, σ), −c, c) (TD3 smoothing). ``next_a`` = π(s_{t+n'}) [N, C, A]. Returns y [N]
     (no gradient)."""
+    next_a = smoothed_target_actions(next_a, key, cfg)
+    next_q = critic_apply(target_params, batch.next_obs, next_a).min(axis=0)  # [N]
+    return target_from_next_q(next_q, batch, cfg)
+
+
+def smoothed_target_actions(next_a: jax.Array, key, cfg: AgentConfig) -> jax.Array:
+    """clip(π(s_{t+n'}) + ε, −1, 1) with ε = clip(N(0, σ), −c, c), gradient stopped."""
     noise = jnp.clip(
         cfg.target_noise * jax.random.normal(key, next_a.shape),
         -cfg.target_noise_clip,
         cfg.target_noise_clip,
     )
-    next_a = jnp.clip(jax.lax.stop_gradient(next_a) + noise, -1.0, 1.0)
-    next_q = critic_apply(target_params, batch.next_obs, next_a).min(axis=0)  # [N]
+    return jnp.clip(jax.lax.stop_gradient(next_a) + noise, -1.0, 1.0)
+
+
+def target_from_next_q(next_q: jax.Array, batch, cfg: AgentConfig) -> jax.Array:
+    """y [N] (no gradient) from the twin-min target Q at s_{t+n'} [N] and the batch's rewards."""
     rewards = targets.shaped_rewards(batch.rewards, batch.intrinsic, batch.terminated)
     ret = targets.nstep_return(rewards, batch.mask, cfg.gamma)
     disc = targets.bootstrap_discount(batch.n_eff, batch.bootstrap, cfg.gamma)

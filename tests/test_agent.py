@@ -146,6 +146,44 @@ def test_shared_encoder_gradients_equal_their_definition(own_actor_batch):
         assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
 
 
+@pytest.mark.parametrize("encoder_sharing", ["separate", "critic"])
+@pytest.mark.parametrize("own_actor_batch", [False, True])
+def test_target_in_joint_pass_gives_the_same_gradients(encoder_sharing, own_actor_batch):
+    """agent.target_in_joint_pass: the target twins as copy 2 of the joint critic pass give the
+    fused update's gradients and metrics (same y, same smoothing noise), with the target's own
+    forward pass gone from the program."""
+    kw = dict(encoder_sharing=encoder_sharing, actor_batch="success" if own_actor_batch else "shared")
+    base, merged = _agent(**kw), _agent(target_in_joint_pass=True, **kw)
+    batch = _batch(jax.random.PRNGKey(11))
+    ab = _batch(jax.random.PRNGKey(12)).replace(success=jnp.ones((N,), bool)) if own_actor_batch else None
+    state = base.init(jax.random.PRNGKey(1), batch.obs)
+    # a target unlike the online critic, so reading the wrong parameters in copy 2 shows
+    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.8 + 0.01, state.critic))
+    key = jax.random.PRNGKey(3)
+    ref = jax.jit(base.fused_grads)(state, batch, key, ab)
+    got = jax.jit(merged.fused_grads)(state, batch, key, ab)
+    for x, y in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(ref[:2])):
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+    assert set(got[2]) == set(ref[2])
+    for k in ("critic/loss", "critic/target_q_mean", "critic/target_q_max", "actor/q_pi", "actor/loss"):
+        np.testing.assert_allclose(got[2][k], ref[2][k], rtol=1e-5, atol=1e-6)
+    # another key changes the smoothing noise and so y: the merged path uses the key
+    other = jax.jit(merged.fused_grads)(state, batch, jax.random.PRNGKey(4), ab)[2]["critic/target_q_mean"]
+    assert float(other) != float(got[2]["critic/target_q_mean"])
+
+    def dots(agent):
+        jx = jax.make_jaxpr(agent.fused_grads)(state, batch, key, ab)
+        return sum(e.primitive.name == "dot_general" for e in jx.jaxpr.eqns)
+    assert dots(merged) < dots(base)
+
+
+def test_target_in_joint_pass_needs_the_fused_update():
+    from ac3_jax.config import TrainConfig, validate
+    with pytest.raises(ValueError, match="agent.target_in_joint_pass.*fused_update"):
+        validate(TrainConfig(agent=AgentConfig(fused_update=False, target_in_joint_pass=True)))
+    validate(TrainConfig(agent=AgentConfig(target_in_joint_pass=True)))
+
+
 def test_shared_encoder_needs_the_fused_update():
     from ac3_jax.config import TrainConfig, validate
     net = dataclasses.replace(NetworkConfig(), encoder_sharing="critic")

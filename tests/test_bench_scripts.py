@@ -50,14 +50,15 @@ def test_update_variants_with_speed_options(tmp_path):
     out = tmp_path / "tt.json"
     cmd = [sys.executable, str(ROOT / "experiments/bench/train_throughput.py"), *SMALL,
            "--variants", "float32:fused:network.gru_impl=autodiff",
-           "float32:fused:network.gru_impl=custom,agent.flat_optimizer=true",
+           "float32:fused:network.gru_impl=custom,agent.flat_optimizer=true,agent.target_in_joint_pass=true",
            "--out", str(out)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=900,
                        env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     base, opt = json.loads(out.read_text())["update_only"]
     assert base["options"] == {"network.gru_impl": "autodiff"} and base["gru_impl"] == "autodiff"
-    assert opt["options"] == {"network.gru_impl": "custom", "agent.flat_optimizer": True} and opt["flat_optimizer"]
+    assert opt["options"] == {"network.gru_impl": "custom", "agent.flat_optimizer": True,
+                              "agent.target_in_joint_pass": True} and opt["flat_optimizer"]
     assert opt["kernels_per_update"] != base["kernels_per_update"]
     bad = subprocess.run(cmd[:-5] + ["--variants", "float32:fused:network.gru_impl"], capture_output=True,
                          text=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})

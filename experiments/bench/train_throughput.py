@@ -89,7 +89,8 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
             "update_body_opcodes": kernels.get("largest_body_opcodes"), "ts": ts}
 
 
-VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "network.gru_impl": ("autodiff", "custom"),
+VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_joint_pass": ("true", "false"),
+                   "network.gru_impl": ("autodiff", "custom"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic")}
 
 

@@ -13,8 +13,10 @@ mkdir -p "$OUT/hlo"
 # Triton GEMMs for every dot fuse a GRU step's gates into its matmul (one kernel per step).
 base="bfloat16:fused"
 bench="--no-iteration --updates 200 --repeats 3"
-timeout "${AC3_T1:-120}" python3 experiments/bench/train_throughput.py $bench --batch-sizes 256 1024 \
-  --variants "$base" --dump-hlo "$OUT/hlo" --out "$OUT/train_throughput_options.json"
+# Session 12: the target twins folded into the joint critic pass (one chained GRU forward fewer).
+timeout "${AC3_T1:-150}" python3 experiments/bench/train_throughput.py $bench --batch-sizes 256 1024 \
+  --variants "$base" "$base:agent.target_in_joint_pass=true" --dump-hlo "$OUT/hlo" \
+  --out "$OUT/train_throughput_options.json"
 echo "train_throughput rc=$?"
 # The full paper iteration (32 envs x 8 MJX steps + 256 updates) with the default update:
 # env steps/s and updates/s while training (the README's number is from 2026-12-14, autodiff).
