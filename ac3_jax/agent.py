@@ -252,19 +252,14 @@ class Agent:
             y = losses.critic_target(self.critic_apply, state.critic_target, next_a, batch, key, cfg)
 
         def joint(critic_params, pred):
-            copies = [critic_params, jax.tree.map(sg, critic_params)]
-            obs = [batch.obs, ab.obs]
-            acts = [batch.actions, pred]
-            if merged:
-                copies.append(jax.tree.map(sg, state.critic_target))
-                obs.append(batch.next_obs)
-                acts.append(next_a)
-            stacked = jax.tree.map(lambda *p: jnp.stack(p), *copies)
+            stacked = self._joint_critics(critic_params, state, merged)
+            acts = jnp.stack([batch.actions, pred, next_a] if merged else [batch.actions, pred])
             if actor_batch is None and not merged:  # both copies score the same states
-                q = jax.vmap(self.critic_apply, in_axes=(0, None, 0))(stacked, batch.obs, jnp.stack(acts))
+                q = jax.vmap(self.critic_apply, in_axes=(0, None, 0))(stacked, batch.obs, acts)
             else:
+                obs = [batch.obs, ab.obs, batch.next_obs] if merged else [batch.obs, ab.obs]
                 obs_k = jax.tree.map(lambda *o: jnp.stack(o), *obs)
-                q = jax.vmap(self.critic_apply)(stacked, obs_k, jnp.stack(acts))  # [copies, 2 twins, N]
+                q = jax.vmap(self.critic_apply)(stacked, obs_k, acts)  # [copies, 2 twins, N]
             y_ = losses.target_from_next_q(sg(q[2]).min(0), batch, cfg) if merged else y
             l_c, m_c = losses.td_loss(q[0], y_, batch.valid)
             l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q)
@@ -311,13 +306,10 @@ class Agent:
                                      state.critic_target, next_a, batch, key, cfg)
 
         def joint(critic_params, pred, f_c):
-            copies, feats, acts = [critic_params, jax.tree.map(sg, critic_params)], [f_c, f_ab], [batch.actions, pred]
-            if merged:
-                copies.append(jax.tree.map(sg, state.critic_target))
-                feats.append(f_next)
-                acts.append(next_a)
-            stacked = jax.tree.map(lambda *p: jnp.stack(p), *copies)
-            q = jax.vmap(self.critic_feat_apply)(stacked, jnp.stack(feats), jnp.stack(acts))
+            feats, acts = ([f_c, f_ab, f_next], [batch.actions, pred, next_a]) if merged else \
+                ([f_c, f_ab], [batch.actions, pred])
+            q = jax.vmap(self.critic_feat_apply)(
+                self._joint_critics(critic_params, state, merged), jnp.stack(feats), jnp.stack(acts))
             y_ = losses.target_from_next_q(sg(q[2]).min(0), batch, cfg) if merged else y
             l_c, m_c = losses.td_loss(q[0], y_, batch.valid)
             l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q)
@@ -328,6 +320,17 @@ class Agent:
         (g_trunk,) = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
         (g_enc,) = enc_vjp(g_f)
         return g_c, {**g_trunk, "encoder": g_enc}, metrics
+
+    @staticmethod
+    def _joint_critics(critic_params, state: AgentState, with_target: bool):
+        """The joint pass's twin critics stacked on a leading copy axis: the online twins (copy
+        0), their stop-gradient copy (1) and, ``with_target``, the target twins (2, gradient
+        stopped)."""
+        sg = jax.lax.stop_gradient
+        copies = [critic_params, jax.tree.map(sg, critic_params)]
+        if with_target:
+            copies.append(jax.tree.map(sg, state.critic_target))
+        return jax.tree.map(lambda *p: jnp.stack(p), *copies)
 
     @staticmethod
     def _step(tx, grads, opt_state, params):
