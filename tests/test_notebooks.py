@@ -192,3 +192,56 @@ def test_compare_runs_notebook(smoke_run, tmp_path, kernel_env):
     assert b["first_explosion_step"] == sorted(
         json.loads(l)["step"] for l in (smoke_run / "metrics.jsonl").read_text().splitlines()
         if json.loads(l)["kind"] == "train")[-2]
+
+
+# ---- test-time diagnostics (experiments/diagnostics) -------------------------------------------
+def test_reach_miss_stats_match_a_loop():
+    from experiments.diagnostics.reach_misses import miss_stats
+
+    rng = np.random.default_rng(0)
+    T, N, max_steps = 12, 5, 12
+    dist = rng.uniform(0.0, 0.5, (T, N, 2))
+    lengths = np.array([12, 3, 7, 1, 12])  # 12 = ran to the limit
+    fin = np.arange(T)[:, None] >= lengths[None, :]
+    closest, best, final, success = miss_stats(dist, fin, max_steps)
+    for i in range(N):
+        steps = range(lengths[i])
+        assert closest[i] == min(max(dist[t, i]) for t in steps)
+        assert best[i, 0] == min(dist[t, i, 0] for t in steps)
+        assert best[i, 1] == min(dist[t, i, 1] for t in steps)
+        assert final[i] == max(dist[lengths[i] - 1, i])
+        assert success[i] == (lengths[i] < max_steps)
+    with pytest.raises(ValueError, match="finished_by"):
+        miss_stats(dist, np.ones((T, N), bool), max_steps)
+
+
+def test_q_ascent_moves_the_chunk_uphill_within_bounds(smoke_run):
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.diagnostics.q_ascent import QAscentAgent
+
+    r = qdiag.restore_latest(smoke_run)
+    agent = r.trainer.agent
+    obs, _ = qdiag.demo_states(r.const, 16)
+    obs = r.const.obs_norm({k: jnp.asarray(v) for k, v in obs.items()})
+    critic = agent.critic_view(r.ts.agent)
+    key = jax.random.PRNGKey(0)
+    pi = agent.actor_apply(r.ts.agent.actor, obs)
+    act = jax.jit(QAscentAgent(agent, 3).act, static_argnums=3)
+    np.testing.assert_allclose(act((r.ts.agent.actor, critic, jnp.float32(0.0)), obs, key, False), pi,
+                               rtol=0, atol=1e-6)  # jit vs eager rounding only
+
+    def min_q(a):
+        return np.asarray(agent.critic_apply(critic, obs, a).min(0))
+
+    eta, steps = 1e-3, 3
+    a = act((r.ts.agent.actor, critic, jnp.float32(eta)), obs, key, False)
+    assert act._cache_size() == 1  # η is traced: one program for every η
+    assert a.shape == pi.shape and a.dtype == pi.dtype
+    assert np.all(np.abs(np.asarray(a)) <= 1.0)
+    move = np.sqrt(np.mean((np.asarray(a) - np.asarray(pi)) ** 2, axis=(-2, -1)))
+    assert np.all(move <= eta * steps * (1 + 1e-4)) and np.all(move > 0)
+    # a small normalised step along the gradient raises min-Q for (almost) every sample
+    gain = min_q(a) - min_q(pi)
+    assert np.mean(gain > 0) >= 0.9, gain

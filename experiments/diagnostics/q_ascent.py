@@ -1,0 +1,102 @@
+"""Does the trained critic know the way? Test-time gradient ascent on min-Q over the chunk.
+
+Restores a run's checkpoint and evaluates, on the same fresh resets, the deterministic actor
+and "Q-ascent" policies: the actor's chunk π(s) moved by ``steps`` steps of normalised gradient
+ascent on min_i Q_i(s, ·),
+
+    A_{k+1} = clip(A_k + η · g_k / rms(g_k), −1, 1),   g_k = ∂ min_i Q_i(s, A_k) / ∂A_k,
+
+with rms over the chunk's C·A entries (so η is the step per action entry, in the agent's
+[−1, 1] units), executed as in training (temporal ensemble or open loop). If success rises with
+η, the critic's action gradient points to success and a stronger Q term in the actor loss (a
+larger λ_Q) can use it; if it falls at every η, the critic's gradient is no guide at the
+actor's chunks, and λ_Q cannot help. The actor itself is unchanged (no training).
+
+  python -m experiments.diagnostics.q_ascent RUN_DIR [RUN_DIR ...] --etas 0 0.01 0.03 0.1 \\
+      --steps 5 --episodes 64 --out FILE.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from ac3_jax.evaluate import make_evaluator
+from experiments.notebooks import qdiag
+
+
+class QAscentAgent:
+    """Duck-types ``Agent.act`` for the evaluator: ``params`` = (actor params, critic view, η),
+    η a traced scalar, so one compiled evaluator serves every η (η = 0 returns π(s) exactly:
+    the chunk is tanh-bounded, so the clip leaves it as it is)."""
+
+    def __init__(self, agent, steps: int):
+        self.agent, self.steps = agent, int(steps)
+
+    def act(self, params, obs, key, explore: bool):
+        actor, critic, eta = params
+        chunk = self.agent.actor_apply(actor, obs)
+
+        def min_q(a):  # per-sample values are independent: grad of the sum = per-sample grads
+            return self.agent.critic_apply(critic, obs, a).min(0).sum()
+
+        def step(a, _):
+            g = jax.grad(min_q)(a)
+            rms = jnp.sqrt(jnp.mean(g**2, axis=(-2, -1), keepdims=True)) + 1e-12
+            return jnp.clip(a + eta * g / rms, -1.0, 1.0), None
+
+        chunk, _ = jax.lax.scan(step, chunk, None, length=self.steps)
+        return chunk
+
+
+def ascent(run_dir: Path, etas: list[float], steps: int, episodes: int, seed: int) -> dict:
+    r = qdiag.restore_latest(run_dir)
+    cfg = r.cfg
+    if cfg.method != "ac3":
+        raise ValueError(f"run {run_dir}: method is {cfg.method!r}; Q-ascent needs a critic (method 'ac3')")
+    if cfg.obs != "state":
+        raise ValueError(f"run {run_dir}: obs is {cfg.obs!r}; this diagnostic handles obs 'state' only")
+    from envs.core import BatchEnv
+
+    benv = BatchEnv(r.trainer.benv.env, episodes)
+    actor, critic = r.ts.agent.actor, r.trainer.agent.critic_view(r.ts.agent)
+    key = jax.random.PRNGKey(seed)  # the same resets for every η
+    ev = make_evaluator(benv, QAscentAgent(r.trainer.agent, steps), cfg.execution,
+                        cfg.ensemble_weight, cfg.agent.chunk_len)
+    rows = []
+    for eta in etas:
+        m = jax.device_get(ev((actor, critic, jnp.float32(eta)), r.const.obs_norm, key, r.const.act_norm))
+        rows.append({"eta": eta, "success_rate": float(m["eval/success_rate"]),
+                     "episode_length": float(m["eval/episode_length"])})
+        print(f"{Path(run_dir).name} @ {r.step}: eta={eta:g} steps={steps}: success "
+              f"{rows[-1]['success_rate']:.3f}, length {rows[-1]['episode_length']:.1f}", flush=True)
+    return {"run": str(run_dir), "step": r.step, "task": cfg.task, "lambda_q": cfg.agent.lambda_q,
+            "steps": steps, "episodes": episodes, "seed": seed, "rows": rows}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("runs", nargs="+")
+    ap.add_argument("--etas", type=float, nargs="+", default=[0.0, 0.01, 0.03, 0.1])
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=12345)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    if any(e < 0 for e in a.etas):
+        ap.error(f"--etas must be >= 0, got {a.etas}")
+    if a.steps < 0 or a.episodes < 1:
+        ap.error("--steps must be >= 0 and --episodes >= 1")
+    res = [ascent(Path(d), a.etas, a.steps, a.episodes, a.seed) for d in a.runs]
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(res, indent=2))
+    return res
+
+
+if __name__ == "__main__":
+    main()
