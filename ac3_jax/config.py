@@ -84,6 +84,12 @@ class AgentConfig:
     explore_noise_clip: float = 0.1
     actor_on_all: bool = False
     """Ablation: train the actor on all transitions instead of successful ones only."""
+    q_on_all: bool = False
+    """Beyond the paper: the actor's Q term −λ_Q·min_i Q(s, π(s)) averaged over all valid
+    samples of its batch, the BC term still over the successful ones only. The paper applies
+    both to B_succ, so the Q term never acts at states of failed episodes, where a near-miss
+    policy stalls (experiments/NOTES.md, reach Q-ascent, 2026-12-17). Needs
+    actor_batch='shared' (with merged_batch for half the batch from successful episodes)."""
     batch_size: int = 256
     bc_reduction: Literal["mean", "sum"] = "sum"
     """BC loss per sample: the squared norm ‖π(s) − A‖² over the chunk's C·A entries ('sum', the
@@ -251,6 +257,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(a.actor_batch in ("shared", "success"), f"agent.actor_batch={a.actor_batch!r}; allowed: 'shared', 'success'")
     need(not (a.actor_on_all and a.actor_batch == "success"),
          "agent.actor_on_all=True needs agent.actor_batch='shared' (a success-only actor batch has no other transitions)")
+    need(not (a.q_on_all and a.actor_batch == "success"),
+         "agent.q_on_all=True needs agent.actor_batch='shared' (a success-only actor batch has no other transitions)")
     need(a.bc_reduction in ("mean", "sum"), f"agent.bc_reduction={a.bc_reduction!r}; allowed: 'mean', 'sum'")
     need(r.shaping in ("none", "constant", "linear"), f"reward.shaping={r.shaping!r}; allowed: 'none', 'constant', 'linear'")
     for name in ("anchor_interval", "goal_resamples", "goal_epochs", "goal_batch", "negs_per_pos"):

@@ -93,7 +93,8 @@ def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentCo
                     lam_q: float | jax.Array) -> tuple[jax.Array, dict]:
     """λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·q_pi, for chunks ``pred`` [N, C, A]
     and q_pi = min_i Q_φi(s, π(s)) [N] (None: no Q term). ``lam_q``: a number, or a traced
-    scalar (runs of one vmapped program that differ in agent.lambda_q)."""
+    scalar (runs of one vmapped program that differ in agent.lambda_q). ``cfg.q_on_all``: the Q
+    term's mean runs over every valid sample instead (m → valid)."""
     sq = (pred - batch.actions) ** 2
     bc = sq.sum((1, 2)) if cfg.bc_reduction == "sum" else sq.mean((1, 2))
     mask = actor_mask(batch, cfg)
@@ -101,8 +102,10 @@ def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentCo
     loss = cfg.lambda_bc * bc_loss
     metrics = {"actor/bc_loss": bc_loss, "actor/b_succ": count}
     if q_pi is not None and _has_q_term(lam_q):
-        q_loss, _ = _masked_mean(-q_pi, mask)
+        q_loss, q_count = _masked_mean(-q_pi, batch.valid if cfg.q_on_all else mask)
         loss = loss + lam_q * q_loss
+        if cfg.q_on_all:
+            metrics["actor/q_count"] = q_count
         metrics["actor/q_pi"] = -q_loss
     metrics["actor/loss"] = loss
     return loss, metrics

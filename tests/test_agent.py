@@ -375,3 +375,41 @@ def test_bad_gru_impl_is_refused():
     from ac3_jax.config import TrainConfig, validate
     with pytest.raises(ValueError, match="network.gru_impl.*'autodiff', 'custom'"):
         validate(TrainConfig(network=NetworkConfig(gru_impl="cudnn")))
+
+
+@pytest.mark.parametrize("q_on_all", [False, True])
+def test_actor_objective_masks_match_numpy(q_on_all):
+    """λ_BC·mean over valid∧success of ‖π − A‖² − λ_Q·mean of min-Q over valid∧success (the
+    paper) or, with agent.q_on_all, over every valid sample; the fused gradients follow it."""
+    agent = _agent(q_on_all=q_on_all)
+    cfg = agent.cfg
+    batch = _batch(jax.random.PRNGKey(3))
+    pred = jax.random.uniform(jax.random.PRNGKey(4), (N, C, A), minval=-1, maxval=1)
+    q_pi = jax.random.normal(jax.random.PRNGKey(5), (N,))
+    loss, m = losses.actor_objective(pred, q_pi, batch, cfg, cfg.lambda_q)
+    valid, succ = np.asarray(batch.valid), np.asarray(batch.success)
+    sq = ((np.asarray(pred) - np.asarray(batch.actions)) ** 2).sum((1, 2))
+    bc_rows = [i for i in range(N) if valid[i] and succ[i]]
+    q_rows = [i for i in range(N) if valid[i] and (q_on_all or succ[i])]
+    bc = sum(sq[i] for i in bc_rows) / len(bc_rows)
+    q = sum(float(q_pi[i]) for i in q_rows) / len(q_rows)
+    np.testing.assert_allclose(float(loss), cfg.lambda_bc * bc - cfg.lambda_q * q, rtol=1e-5)
+    np.testing.assert_allclose(float(m["actor/bc_loss"]), bc, rtol=1e-5)
+    assert float(m["actor/b_succ"]) == len(bc_rows) == 3
+    assert ("actor/q_count" in m) == q_on_all and (not q_on_all or float(m["actor/q_count"]) == 5)
+    # the fused update's actor gradient is the gradient of this objective
+    state = agent.init(jax.random.PRNGKey(1), batch.obs)
+    _, g_a, _ = jax.jit(agent.fused_grads)(state, batch, jax.random.PRNGKey(2))
+    ref = jax.grad(lambda p: agent._actor_loss(p, state.critic, batch)[0])(state.actor)
+    for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+    if q_on_all:  # and it is not the paper's masked gradient
+        paper = _agent().fused_grads(state, batch, jax.random.PRNGKey(2))[1]
+        assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(paper)))
+
+
+def test_q_on_all_needs_the_shared_actor_batch():
+    from ac3_jax.config import TrainConfig, validate
+    with pytest.raises(ValueError, match="agent.q_on_all.*actor_batch"):
+        validate(TrainConfig(agent=AgentConfig(q_on_all=True, actor_batch="success")))
+    validate(TrainConfig(agent=AgentConfig(q_on_all=True, actor_batch="shared")))
