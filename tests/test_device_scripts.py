@@ -25,9 +25,10 @@ def _copy_code(dst: Path) -> Path:
 
 
 def _run_grid(code: Path, name: str, out: Path, cache: Path, seed: Path | None = None,
-              extra: tuple = (), grid_root: Path | None = None):
+              extra: tuple = (), grid_root: Path | None = None, qascent_s: int = 0):
     env = dict(os.environ, OUT=str(out), AC3_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu",
-               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+               AC3_QASCENT_S=str(qascent_s), AC3_QASCENT_EPISODES="4")
     env.pop("AC3_CACHE_SEED", None)
     env.pop("AC3_GRID_ROOT", None)
     if seed is not None:
@@ -54,12 +55,15 @@ def test_run_grid_packs_continues_and_reuses_compile_cache(tmp_path):
     stop = ("--set", "reward.shaping=none", "--set", "max_wall_s=0.001")
 
     out1 = tmp_path / "o1"
-    r = _run_grid(code, "long", out1, cache, extra=stop, grid_root=root)
+    r = _run_grid(code, "long", out1, cache, extra=stop, grid_root=root, qascent_s=120)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert sorted(p.name for p in out1.iterdir()) == ["jaxcache.tgz", "long.tgz"]
     with tarfile.open(out1 / "long.tgz") as t:
         names = t.getnames()
+        qa = json.loads(t.extractfile("long/probe_countdown-ac3-s0/q_ascent.json").read())
     assert "long/summary.json" in names and "long/probe_countdown-ac3-s0/eval.csv" in names
+    # AC3_QASCENT_S: the Q-ascent check ran on the run's checkpoint, one row per η
+    assert [row["eta"] for row in qa[0]["rows"]] == [0.0, 0.03, 0.1] and qa[0]["episodes"] == 4
     assert not any("/checkpoints" in n for n in names)  # the training state stays behind
     run = root / "long" / "probe_countdown-ac3-s0"
     assert (run / "checkpoints").is_dir() and not (code / "experiments/results/long").exists()

@@ -2,7 +2,8 @@
 # One device call = one grid (see experiments/device/README.md):
 #   1. train the grid (experiments.run) under a hard deadline, logging GPU utilisation;
 #   2. run the q_diagnostics notebook as a script (no Jupyter on the GPU image) on every AC3 run
-#      that left a checkpoint, all in parallel, under a second deadline;
+#      that left a checkpoint, all in parallel, under a second deadline (with AC3_QASCENT_S > 0,
+#      each state run then gets the test-time Q-ascent check under a deadline of that many s);
 #   3. pack the grid folder without its checkpoints into $OUT/<name>.tgz, because the device
 #      returns at most 8 files.
 # Usage: experiments/device/run_grid.sh NAME TRAIN_DEADLINE_S DIAG_DEADLINE_S -- <experiments.run args>
@@ -72,11 +73,22 @@ for run in "$grid"/*/; do
   [ -d "$run/checkpoints" ] && grep -q '"method": "ac3"' "$run/config.json" 2>/dev/null || continue
   # no preallocation: three notebooks at once each asked for 75 % of the card and two died of
   # CUDA out-of-memory (2026-12-16, pan_ac3_2026-12-16)
-  XLA_PYTHON_CLIENT_PREALLOCATE=false \
-  timeout --kill-after=10 "$diag_deadline" python experiments/notebooks/run_notebook.py q_diagnostics \
-    --script --param "run_dir=$run" > "$run/diagnostics.log" 2>&1 &
+  (
+    XLA_PYTHON_CLIENT_PREALLOCATE=false \
+    timeout --kill-after=10 "$diag_deadline" python experiments/notebooks/run_notebook.py q_diagnostics \
+      --script --param "run_dir=$run" > "$run/diagnostics.log" 2>&1
+    # AC3_QASCENT_S > 0: then test-time Q-ascent on the run's checkpoint (state runs), under that
+    # deadline: does the critic's action gradient point to success (experiments/diagnostics/q_ascent.py)?
+    if [ "${AC3_QASCENT_S:-0}" -gt 0 ] && grep -q '"obs": "state"' "$run/config.json"; then
+      XLA_PYTHON_CLIENT_PREALLOCATE=false \
+      timeout --kill-after=10 "$AC3_QASCENT_S" python -m experiments.diagnostics.q_ascent "$run" \
+        --etas 0 0.03 0.1 --steps 5 --episodes "${AC3_QASCENT_EPISODES:-50}" --out "$run/q_ascent.json" \
+        > "$run/q_ascent.log" 2>&1
+    fi
+  ) &
 done
 wait
 echo "diagnostics done after $(( $(date +%s) - t1 )) s" | tee -a "$grid/grid.log"
 tail -n 3 "$grid"/*/diagnostics.log 2>/dev/null | tail -n 40
+tail -n 4 "$grid"/*/q_ascent.log 2>/dev/null | tail -n 40
 tail -n 25 "$grid/grid.log"
