@@ -397,15 +397,13 @@ def test_actor_objective_masks_match_numpy(q_on_all):
     np.testing.assert_allclose(float(m["actor/bc_loss"]), bc, rtol=1e-5)
     assert float(m["actor/b_succ"]) == len(bc_rows) == 3
     assert ("actor/q_count" in m) == q_on_all and (not q_on_all or float(m["actor/q_count"]) == 5)
-    # the fused update's actor gradient is the gradient of this objective
-    state = agent.init(jax.random.PRNGKey(1), batch.obs)
-    _, g_a, _ = jax.jit(agent.fused_grads)(state, batch, jax.random.PRNGKey(2))
-    ref = jax.grad(lambda p: agent._actor_loss(p, state.critic, batch)[0])(state.actor)
-    for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(ref)):
-        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
-    if q_on_all:  # and it is not the paper's masked gradient
-        paper = _agent().fused_grads(state, batch, jax.random.PRNGKey(2))[1]
-        assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(paper)))
+    if q_on_all:  # the fused update's actor gradient is this objective's (the paper's mask:
+        # test_fused_gradients_equal_separate_losses)
+        state = agent.init(jax.random.PRNGKey(1), batch.obs)
+        _, g_a, _ = jax.jit(agent.fused_grads)(state, batch, jax.random.PRNGKey(2))
+        ref = jax.jit(jax.grad(lambda p: agent._actor_loss(p, state.critic, batch)[0]))(state.actor)
+        for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
 
 
 def test_q_on_all_needs_the_shared_actor_batch():

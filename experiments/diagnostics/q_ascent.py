@@ -8,9 +8,11 @@ ascent on min_i Q_i(s, ·),
 
 with rms over the chunk's C·A entries (so η is the step per action entry, in the agent's
 [−1, 1] units), executed as in training (temporal ensemble or open loop). If success rises with
-η, the critic's action gradient points to success and a stronger Q term in the actor loss (a
-larger λ_Q) can use it; if it falls at every η, the critic's gradient is no guide at the
-actor's chunks, and λ_Q cannot help. The actor itself is unchanged (no training).
+η, the critic's action gradient points to success where the policy acts; if it falls at every
+η, the gradient is no guide at the actor's chunks and a larger λ_Q cannot help. The first is
+necessary for a stronger Q term to pay off in training, not sufficient: on CPU reach it rose
+at every λ_Q while training with larger λ_Q or with the Q term on all states gained nothing
+(experiments/results/reach_cpu_diag_2026-12-17/). The actor itself is unchanged (no training).
 
   python -m experiments.diagnostics.q_ascent RUN_DIR [RUN_DIR ...] --etas 0 0.01 0.03 0.1 \\
       --steps 5 --episodes 64 --out FILE.json
@@ -19,7 +21,6 @@ actor's chunks, and λ_Q cannot help. The actor itself is unchanged (no training
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import jax
@@ -93,8 +94,7 @@ def main(argv=None):
         ap.error("--steps must be >= 0 and --episodes >= 1")
     res = [ascent(Path(d), a.etas, a.steps, a.episodes, a.seed) for d in a.runs]
     if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=2))
+        qdiag.write_json(Path(a.out), res)
     return res
 
 

@@ -20,7 +20,6 @@ the imitation (which target it heads for). Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import jax
@@ -89,6 +88,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=12345)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    if a.episodes < 1:
+        ap.error(f"--episodes must be >= 1, got {a.episodes}")
     res = [misses(Path(d), a.episodes, a.seed) for d in a.runs]
     for x in res:
         c = x["closest_fail"]
@@ -99,8 +100,7 @@ def main(argv=None):
                  f", best L/R median {x['best_left_fail']['median']:.3f}/{x['best_right_fail']['median']:.3f}"
                  if c["n"] else ""))
     if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=2))
+        qdiag.write_json(Path(a.out), res)
     return res
 
 

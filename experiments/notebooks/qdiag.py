@@ -185,6 +185,8 @@ def jsonable(x: Any) -> Any:
 
 
 def write_json(path: Path, obj: Any) -> None:
+    """``obj`` as JSON (non-finite floats as null), creating the parent folders."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(jsonable(obj), indent=2))
 
 
