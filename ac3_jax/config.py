@@ -36,12 +36,15 @@ class NetworkConfig:
     dtype: Literal["float32", "bfloat16"] = "float32"
     """Compute dtype of the networks' matmuls/convolutions. Parameters, optimiser state, the
     GRU's carried state and gates, LayerNorm statistics, losses and targets stay float32."""
-    gru_impl: Literal["autodiff", "custom"] = "custom"
+    gru_impl: Literal["autodiff", "custom", "pallas"] = "custom"
     """How the GRU recurrence is differentiated: "custom" (default; ``networks.gru_recurrence``:
     a hand-written backward with the recurrent weight's gradient as one matmul after the loop)
     or "autodiff" (JAX's reverse mode of the unrolled loop). Same math; on an H200 the paper
     update ran 325 instead of 262 updates/s, 457 instead of 510 kernels per update
-    (experiments/results/update_rate_2026-12-16/)."""
+    (experiments/results/update_rate_2026-12-16/). "pallas": the custom math with one Pallas
+    kernel per step each way (``ac3_jax/gru_pallas.py``, 2 + 3 → 1 + 1 kernels per forward +
+    backward step; needs ``gru`` a multiple of 16); Pallas' interpreter off the GPU (slow: for
+    tests); not timed on a GPU yet."""
     view_towers: Literal["vmap", "loop"] = "vmap"
     """Pixel encoder: the per-camera conv towers vmapped over the camera axis ("vmap": each conv
     becomes one grouped conv) or one ordinary conv per camera on its slice of the same stacked
@@ -247,8 +250,10 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          "network.encoder_sharing='critic' needs agent.fused_update=True (the sequential update has no shared-encoder form)")
     need(not (a.target_in_joint_pass and not a.fused_update),
          "agent.target_in_joint_pass=True needs agent.fused_update=True (the sequential update has no joint critic pass)")
-    need(cfg.network.gru_impl in ("autodiff", "custom"),
-         f"network.gru_impl={cfg.network.gru_impl!r}; allowed: 'autodiff', 'custom'")
+    need(cfg.network.gru_impl in ("autodiff", "custom", "pallas"),
+         f"network.gru_impl={cfg.network.gru_impl!r}; allowed: 'autodiff', 'custom', 'pallas'")
+    need(cfg.network.gru_impl != "pallas" or cfg.network.gru % 16 == 0,
+         f"network.gru={cfg.network.gru} with network.gru_impl='pallas'; allowed: a multiple of 16")
     need(cfg.network.goal_latent in ("raw", "unit"),
          f"network.goal_latent={cfg.network.goal_latent!r}; allowed: 'raw', 'unit'")
     for name in ("hidden", "gru", "feature_dim", "goal_dim"):

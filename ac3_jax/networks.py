@@ -260,7 +260,7 @@ def _gru_bwd(dtype, res, g_out):
 
 gru_recurrence.defvjp(_gru_fwd, _gru_bwd)
 
-GRU_IMPLS = ("autodiff", "custom")
+GRU_IMPLS = ("autodiff", "custom", "pallas")
 
 
 class ChunkGRU(nn.Module):
@@ -268,7 +268,8 @@ class ChunkGRU(nn.Module):
 
     With ``dtype=bfloat16`` the matmuls take bf16 inputs and accumulate in float32; the gate
     arithmetic and the carried hidden state stay float32 over the C steps. ``impl``: "custom"
-    (``gru_recurrence``'s own backward) or "autodiff" (JAX differentiates the unrolled loop)."""
+    (``gru_recurrence``'s own backward), "autodiff" (JAX differentiates the unrolled loop) or
+    "pallas" (``gru_pallas.gru_recurrence_pallas``: the custom math, one kernel per step)."""
 
     features: int
     dtype: Dtype = jnp.float32
@@ -285,6 +286,10 @@ class ChunkGRU(nn.Module):
         b_hn = self.param("hidden_bias_n", nn.initializers.zeros, (h_dim,))
         if self.impl == "custom":
             out = gru_recurrence(xi, w_h, b_hn, self.dtype)
+        elif self.impl == "pallas":  # one Pallas kernel per step (ac3_jax/gru_pallas.py)
+            from ac3_jax.gru_pallas import gru_recurrence_pallas
+
+            out = gru_recurrence_pallas(xi, w_h, b_hn, self.dtype)
         else:
             out = _gru_forward(xi, w_h, b_hn, self.dtype, keep=False)[0]
         return out.astype(self.dtype)

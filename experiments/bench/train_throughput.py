@@ -90,7 +90,7 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
 
 
 VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_joint_pass": ("true", "false"),
-                   "network.gru_impl": ("autodiff", "custom"),
+                   "network.gru_impl": ("autodiff", "custom", "pallas"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic")}
 
 
