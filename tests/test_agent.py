@@ -373,7 +373,7 @@ def test_speed_options_give_the_same_update(option):
 
 def test_bad_gru_impl_is_refused():
     from ac3_jax.config import TrainConfig, validate
-    with pytest.raises(ValueError, match="network.gru_impl.*'autodiff', 'custom'"):
+    with pytest.raises(ValueError, match="network.gru_impl.*'autodiff', 'custom', 'pallas'"):
         validate(TrainConfig(network=NetworkConfig(gru_impl="cudnn")))
 
 

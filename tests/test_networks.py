@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import flax.linen as nn
 
 from ac3_jax import networks
@@ -173,3 +174,43 @@ def test_pixel_view_towers_loop_equals_vmap():
     # The loop's own initialisation has vmap's per-camera scale (fan-in of one camera's kernel).
     k_v, k_l = p_v["views"]["conv1"]["kernel"], p_l["views"]["conv1"]["kernel"]
     assert 0.5 < float(k_l.std() / k_v.std()) < 2.0
+
+
+def test_pallas_gru_matches_numpy_and_the_custom_gru(monkeypatch):
+    """network.gru_impl="pallas" (one Pallas kernel per step, run by Pallas' interpreter on the
+    CPU): forward and all three gradients equal the NumPy reference, with rows that need padding
+    to the row block (B = 40 → 2 blocks of 32), several column programs and K steps (H = 32 in
+    blocks of 16), and under vmap (the twin critics) with bf16 matmul inputs against the custom
+    GRU."""
+    from ac3_jax import gru_pallas
+
+    monkeypatch.setattr(gru_pallas, "COL_BLOCK", 16)
+    k = jax.random.split(jax.random.PRNGKey(5), 4)
+    B, C, H = 40, 3, 32
+    xi = jax.random.normal(k[0], (B, C, 3 * H))
+    w = jax.random.normal(k[1], (H, 3 * H)) / np.sqrt(H)
+    b = jax.random.normal(k[2], (H,)) * 0.3
+    g_out = jax.random.normal(k[3], (B, C, H))
+    f = lambda xi, w, b: (gru_pallas.gru_recurrence_pallas(xi, w, b, jnp.float32) * g_out).sum()
+    got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(xi, w, b)
+    for g, r in zip(got, _np_gru_backward(xi, w, b, g_out)):
+        assert g.shape == r.shape and g.dtype == jnp.float32
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
+    out = gru_pallas.gru_recurrence_pallas(xi, w, b, jnp.float32)
+    np.testing.assert_allclose(out, networks._gru_forward(xi, w, b, jnp.float32, False)[0], rtol=1e-5, atol=1e-6)
+
+    xi2, w2, b2, g2 = (jnp.stack([x, x[::-1] * 0.5]) for x in (xi[:7], w, b, g_out[:7]))
+    def total(fn):
+        return lambda xi, w, b: (jax.vmap(lambda x, ww, bb: fn(x, ww, bb, jnp.bfloat16))(xi, w, b) * g2).sum()
+    gp = jax.jit(jax.grad(total(gru_pallas.gru_recurrence_pallas), (0, 1, 2)))(xi2, w2, b2)
+    gc = jax.grad(total(networks.gru_recurrence), (0, 1, 2))(xi2, w2, b2)
+    for p, c in zip(gp, gc):
+        assert p.shape == c.shape and p.dtype == jnp.float32
+        np.testing.assert_allclose(p, c, rtol=1e-3, atol=1e-3 * float(jnp.abs(c).max()))
+
+
+def test_pallas_gru_needs_a_width_of_16s():
+    from ac3_jax.config import NetworkConfig, TrainConfig, validate
+    with pytest.raises(ValueError, match=r"network\.gru=24 with network\.gru_impl='pallas'; allowed: a multiple of 16"):
+        validate(TrainConfig(network=NetworkConfig(gru=24, gru_impl="pallas")))
+    validate(TrainConfig(network=NetworkConfig(gru=32, gru_impl="pallas")))
