@@ -7,7 +7,7 @@
 set -u
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1
-mkdir -p "$OUT/hlo"
+mkdir -p "$OUT/hlo/pallas"
 # Session 9 measured the options (results/update_rate_2026-12-16). Session 10: the default (custom
 # GRU backward) at 256 and 1024 with its HLO, the full paper iteration with it, and whether
 # Triton GEMMs for every dot fuse a GRU step's gates into its matmul (one kernel per step).
@@ -18,6 +18,12 @@ timeout "${AC3_T1:-150}" python3 experiments/bench/train_throughput.py $bench --
   --variants "$base" "$base:agent.target_in_joint_pass=true" --dump-hlo "$OUT/hlo" \
   --out "$OUT/train_throughput_options.json"
 echo "train_throughput rc=$?"
+# Session 14: the Pallas GRU (one kernel per step each way), in a process of its own so a
+# lowering failure cannot cost the rows above; its log comes back.
+timeout "${AC3_T0:-130}" python3 experiments/bench/train_throughput.py $bench --batch-sizes 256 \
+  --variants "$base:network.gru_impl=pallas" "$base:network.gru_impl=pallas,agent.target_in_joint_pass=true" \
+  --dump-hlo "$OUT/hlo/pallas" --out "$OUT/train_throughput_pallas.json" > "$OUT/train_throughput_pallas.log" 2>&1
+echo "pallas rc=$?"; tail -c 2000 "$OUT/train_throughput_pallas.log"
 # The full paper iteration (32 envs x 8 MJX steps + 256 updates) with the default update:
 # env steps/s and updates/s while training (the README's number is from 2026-12-14, autodiff).
 timeout "${AC3_T2:-160}" python3 experiments/bench/train_throughput.py --batch-sizes 256 --variants "$base" \
