@@ -111,6 +111,7 @@ class Agent:
     ):
         self.cfg = agent_cfg
         self.net_cfg = net_cfg
+        self._init_jit = None  # jax.jit(self.init_params), made on first use
         self.action_size = action_size
         self.use_critic = use_critic
         C, H = agent_cfg.chunk_len, net_cfg.hidden
@@ -181,9 +182,11 @@ class Agent:
 
     # ---- state -------------------------------------------------------------------------------
     def init_params(self, key: jax.Array, example_obs: Obs):
-        """(actor, critic) parameters. ``init`` runs it op by op (in a test process those small
-        executables are cached across tests); jit it where one program compiles faster (a pixel
-        agent's few hundred initialiser ops: ``experiments/bench/update_breakdown.py``)."""
+        """(actor, critic) parameters. ``init`` runs it as one jitted program: op by op, a fresh
+        process spent ~10 s of the smoke trainer's ~20-s set-up on the 2-core CPU dispatching the
+        initialisers' hundreds of small ops one at a time (the unrolled GRUs, QR for the
+        orthogonal kernels); jitted the program compiles in about half that, and a test
+        session's XLA cache (tests/conftest.py) loads it for every later agent of that shape."""
         k_a, k_c = jax.random.split(key)
         actor = self.actor_net.init(k_a, example_obs)["params"]
         dummy = jnp.zeros((1, self.cfg.chunk_len, self.action_size), jnp.float32)
@@ -198,7 +201,11 @@ class Agent:
 
     def init(self, key: jax.Array, example_obs: Obs, params=None) -> AgentState:
         """The agent's state; ``params``: (actor, critic) from ``init_params`` if already made."""
-        actor, critic = self.init_params(key, example_obs) if params is None else params
+        if params is None:
+            if self._init_jit is None:
+                self._init_jit = jax.jit(self.init_params)
+            params = self._init_jit(key, example_obs)
+        actor, critic = params
         return AgentState(
             actor=actor,
             critic=critic,

@@ -26,6 +26,14 @@ def gather_states(demo_obs: Obs, idx: jax.Array) -> Obs:
     return {k: v[idx[:, 0], idx[:, 1]] for k, v in demo_obs.items()}
 
 
+# One program per shape: op by op, the 5 resamples of the smoke trainer's set-up took ~5 s of
+# dispatch on the 2-core CPU.
+_sample_triplets = jax.jit(
+    triplets.sample_triplets,
+    static_argnames=("num_queries_per_demo", "max_length", "pos_window", "neg_gap_frac",
+                     "negs_per_pos", "other_demo_frac"))
+
+
 def pretrain(
     goal_apply: Callable[[Any, Obs], jax.Array],
     params: Any,
@@ -41,6 +49,7 @@ def pretrain(
     tx = optax.adamw(cfg.goal_lr)
     opt_state = tx.init(params)
     state_lengths = jnp.asarray(lengths, jnp.int32) + 1  # states per demo
+    max_length = int(np.max(lengths)) + 1
 
     def loss_fn(p, q, pos, neg):
         z = goal_apply(p, normalize(q)), goal_apply(p, normalize(pos)), goal_apply(p, normalize(neg))
@@ -71,9 +80,9 @@ def pretrain(
     history = []
     for _ in range(cfg.goal_resamples):
         key, k_trip = jax.random.split(key)
-        trip = triplets.sample_triplets(
-            k_trip, state_lengths, pos_window=cfg.pos_window, neg_gap_frac=cfg.neg_gap_frac,
-            negs_per_pos=cfg.negs_per_pos,
+        trip = _sample_triplets(
+            k_trip, state_lengths, max_length=max_length, pos_window=cfg.pos_window,
+            neg_gap_frac=cfg.neg_gap_frac, negs_per_pos=cfg.negs_per_pos,
         )
         for _ in range(cfg.goal_epochs):
             key, k_ep = jax.random.split(key)

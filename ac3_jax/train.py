@@ -176,7 +176,7 @@ class Trainer:
         example = {k: jnp.zeros((1,) + v.shape, v.dtype) for k, v in self.obs_spec.items()}
         agent_state = self.agent.init(k_agent, self.policy_obs(example, None))
         info = {}
-        goal_params = self.agent.goal_net.init(k_gnet, example)["params"]  # single frames
+        goal_params = jax.jit(self.agent.goal_net.init)(k_gnet, example)["params"]  # single frames
         use_goal = cfg.method == "ac3" and cfg.reward.shaping != "none"
         if use_goal:
             t0 = time.time()

@@ -204,9 +204,10 @@ def main(argv=None):
         agent = Agent(ACTION_SIZE, args.obs, tuple(sorted(dims)), acfg, net)
         batch = synthetic_batch(jax.random.PRNGKey(0), args.batch_size, acfg.chunk_len, acfg.nstep,
                                 ACTION_SIZE, dims, shape)
-        # the initialisers as one program: op by op, a pixel agent's take 43 s on the 2-core CPU
+        # Agent.init runs the initialisers as one program (op by op a pixel agent's took 43 s on
+        # the 2-core CPU)
         k = jax.random.PRNGKey(1)
-        state = agent.init(k, batch.obs, jax.jit(agent.init_params)(k, batch.obs))
+        state = agent.init(k, batch.obs)
         for name, fn in pieces(agent, state, batch, jax.random.PRNGKey(2)).items():
             if args.pieces and name not in args.pieces:
                 continue
