@@ -135,7 +135,8 @@ def main():
     ap.add_argument("--updates", type=int, default=200, help="updates per timed jitted call")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=4, help="timed full iterations")
-    ap.add_argument("--small", action="store_true", help="tiny networks (CPU check)")
+    ap.add_argument("--small", action="store_true",
+                    help="tiny networks and chunks (width 32, C = 4, n = 2; CPU check)")
     ap.add_argument("--no-iteration", action="store_true", help="update-only numbers")
     ap.add_argument("--no-collect-only", action="store_true",
                     help="skip the collect-only iteration (one compile less)")
@@ -147,7 +148,9 @@ def main():
     args = ap.parse_args()
     env_options = json.loads(args.env_options)
 
-    small = dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16)) if args.small else {}
+    # C = 4: the unrolled 16-step GRUs were most of the CPU tests' compile time
+    small = (dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16, chunk_len=4, nstep=2))
+             if args.small else {})
     results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
                "jax": jax.__version__, "date": datetime.now(timezone.utc).isoformat(),
                "command": " ".join(sys.argv), "xla_flags": os.environ.get("XLA_FLAGS", ""),

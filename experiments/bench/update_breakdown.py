@@ -184,7 +184,8 @@ def main(argv=None):
                     help="pixels: the paper_pixels encoder on synthetic uint8 3 x 84x84 x 4-frame "
                          "images + proprioception (adds the encoder and RandomShift pieces)")
     ap.add_argument("--image-size", type=int, default=84)
-    ap.add_argument("--small", action="store_true", help="tiny networks (CPU check)")
+    ap.add_argument("--small", action="store_true",
+                    help="tiny networks and chunks (width 32, C = 4, n = 2; CPU check)")
     ap.add_argument("--out", default=str(ROOT / "experiments/results/update_breakdown.json"))
     args = ap.parse_args(argv)
     preset = load_preset("paper")
@@ -196,8 +197,9 @@ def main(argv=None):
         dtype, fused, extra = parse_variant(v)
         net = NetworkConfig(32, 32, 32, 16) if args.small else preset.network
         net = dataclasses.replace(net, dtype=dtype, **extra["network"])
+        small = dict(chunk_len=4, nstep=2) if args.small else {}
         acfg = dataclasses.replace(preset.agent, batch_size=args.batch_size, fused_update=fused,
-                                   **extra["agent"])
+                                   **small, **extra["agent"])
         pixels = args.obs == "pixels"
         dims = {"proprio": OBS_DIMS["proprio"]} if pixels else OBS_DIMS
         shape = (PIXEL_SHAPE[0], args.image_size, args.image_size, PIXEL_SHAPE[3]) if pixels else None
