@@ -26,11 +26,13 @@ timeout "${AC3_T0:-130}" python3 experiments/bench/train_throughput.py $bench --
 echo "pallas rc=$?"; tail -c 2000 "$OUT/train_throughput_pallas.log"
 # The full paper iteration (32 envs x 8 MJX steps + 256 updates) with the default update:
 # env steps/s and updates/s while training (the README's number is from 2026-12-14, autodiff).
-timeout "${AC3_T2:-160}" python3 experiments/bench/train_throughput.py --batch-sizes 256 --variants "$base" \
+timeout "${AC3_T2:-140}" python3 experiments/bench/train_throughput.py --batch-sizes 256 --variants "$base" \
   --updates 50 --repeats 1 --iterations 3 --goal-epochs 1 --no-collect-only \
   --out "$OUT/train_throughput_iteration.json"
 echo "iteration rc=$?"
-timeout "${AC3_T3:-270}" python3 experiments/bench/xla_flags.py --variants triton_any no_split_k --timeout 130 \
+# The defaults add up to 150 + 130 + 140 + 130 = 550 s, inside one 600-s device call; the
+# split-K variant (no_split_k) is left for a later call.
+timeout "${AC3_T3:-130}" python3 experiments/bench/xla_flags.py --variants triton_any --timeout 120 \
   --out "$OUT/train_throughput_xla.json" -- $bench --batch-sizes 256 --variants "$base"
 echo "xla_flags rc=$?"
 tar czf "$OUT/hlo.tgz" -C "$OUT" hlo && rm -rf "$OUT/hlo"
