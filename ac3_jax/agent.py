@@ -111,7 +111,6 @@ class Agent:
     ):
         self.cfg = agent_cfg
         self.net_cfg = net_cfg
-        self._init_jit = None  # jax.jit(self.init_params), made on first use
         self.action_size = action_size
         self.use_critic = use_critic
         C, H = agent_cfg.chunk_len, net_cfg.hidden
@@ -149,6 +148,7 @@ class Agent:
             self.actor_apply, self.critic_apply if use_critic else None, agent_cfg,
             lambda_q=None if use_critic else 0.0,
         )
+        self._init_jit = jax.jit(self.init_params)  # traced on the first init
 
     # ---- apply functions (obs already normalised) -------------------------------------------
     def actor_apply(self, params, obs: Obs) -> jax.Array:
@@ -201,11 +201,7 @@ class Agent:
 
     def init(self, key: jax.Array, example_obs: Obs, params=None) -> AgentState:
         """The agent's state; ``params``: (actor, critic) from ``init_params`` if already made."""
-        if params is None:
-            if self._init_jit is None:
-                self._init_jit = jax.jit(self.init_params)
-            params = self._init_jit(key, example_obs)
-        actor, critic = params
+        actor, critic = self._init_jit(key, example_obs) if params is None else params
         return AgentState(
             actor=actor,
             critic=critic,

@@ -48,7 +48,7 @@ def _interpret() -> bool:
     return jax.default_backend() != "gpu"
 
 
-def _sigmoid(x):
+def _sigmoid(x):  # written out: only exp is needed from the Triton lowering
     return 1.0 / (1.0 + jnp.exp(-x))
 
 
@@ -177,11 +177,11 @@ def _forward(xi, w_h, b_hn, dtype, keep: bool):
     h_dim = three_h // 3
     bp = -(-b // ROW_BLOCK) * ROW_BLOCK
     xi2 = _pad_rows(xi.astype(jnp.float32), bp).reshape(bp, c * three_h)
-    w = w_h.astype(dtype)
+    w, b32 = w_h.astype(dtype), b_hn.astype(jnp.float32)
     h = jnp.zeros((bp, h_dim), jnp.float32)
     outs, saved = [], []
     for t in range(c):
-        res = _fwd_step(h, w, xi2, b_hn.astype(jnp.float32), t, dtype, keep)
+        res = _fwd_step(h, w, xi2, b32, t, dtype, keep)
         if keep:
             saved.append((h, *res[1:]))
         h = res[0]
@@ -213,14 +213,10 @@ def _vjp_bwd(dtype, res, g_out):
         g, d_r, d_z, d_a, d_n = _bwd_step(g, go2, t, saved[t], w_t)
         d_hh.append(jnp.concatenate([d_r, d_z, d_a], -1))
         d_ns.append(d_n)
-    d_hh = jnp.stack(d_hh[::-1], axis=1)[:b]  # [B, C, 3H]
-    d_n = jnp.stack(d_ns[::-1], axis=1)[:b]
-    h_prev = jnp.stack([s[0] for s in saved], axis=1)[:b]
-    d_xi = jnp.concatenate([d_hh[..., :2 * h_dim], d_n], -1)
-    d_w = jnp.dot(h_prev.reshape(b * c, h_dim).astype(dtype).T, d_hh.reshape(b * c, -1).astype(dtype),
-                  preferred_element_type=jnp.float32)
-    d_b = d_hh[..., 2 * h_dim:].sum((0, 1))
-    return d_xi, d_w, d_b
+    from ac3_jax.networks import gru_param_grads  # networks imports this module lazily
+
+    return gru_param_grads(jnp.stack([s[0] for s in saved], axis=1)[:b],
+                           jnp.stack(d_hh[::-1], axis=1)[:b], jnp.stack(d_ns[::-1], axis=1)[:b], dtype)
 
 
 gru_recurrence_pallas.defvjp(_vjp_fwd, _vjp_bwd)

@@ -246,12 +246,17 @@ def _gru_bwd(dtype, res, g_out):
         d_ns.append(d_n)
         d_hh.append(hh_t)
         g = g * z + jnp.dot(hh_t.astype(dtype), w_t, preferred_element_type=jnp.float32)
-    d_hh = jnp.stack(d_hh[::-1], axis=1)  # [B, C, 3H]
-    h_prev = jnp.stack([s[0] for s in saved], axis=1)  # [B, C, H]
+    return gru_param_grads(jnp.stack([s[0] for s in saved], axis=1), jnp.stack(d_hh[::-1], axis=1),
+                           jnp.stack(d_ns[::-1], axis=1), dtype)
+
+
+def gru_param_grads(h_prev: jax.Array, d_hh: jax.Array, d_n: jax.Array, dtype: Dtype):
+    """The GRU's gradients from the reverse loop's per-step values (h_prev [B, C, H], d_hh =
+    [d_r, d_z, d_a] [B, C, 3H], d_n [B, C, H]): (d_xi, d_w_h, d_b_hn). The input projections'
+    gradient differs from d_hh only in the n gate (d_n, not d_n ⊙ r), assembled once after the
+    loop; the recurrent weight's gradient is ONE [H, B·C]·[B·C, 3H] matmul."""
     b, c, hd = h_prev.shape
-    # The input projections' gradient differs from d_hh only in the n gate (d_n, not d_n ⊙ r):
-    # assembled once after the loop rather than once per step.
-    d_xi = jnp.concatenate([d_hh[..., :2 * hd], jnp.stack(d_ns[::-1], axis=1)], -1)
+    d_xi = jnp.concatenate([d_hh[..., :2 * hd], d_n], -1)
     d_w = jnp.dot(h_prev.reshape(b * c, hd).astype(dtype).T, d_hh.reshape(b * c, -1).astype(dtype),
                   preferred_element_type=jnp.float32)
     d_b = d_hh[..., 2 * hd:].sum((0, 1))
