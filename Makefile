@@ -9,6 +9,10 @@ ARGS    ?=
 NAME    ?=
 TASKS   ?= $(TASK)
 METHODS ?= ac3 bc
+# make test: pytest-xdist workers (0 = in-process), one test file per worker (module fixtures
+# are built once); 2 workers took the suite 1908 -> 1498 s on the 2-core CPU machine
+# (experiments/results/cpu_suite_2026-12-17/)
+TEST_WORKERS ?= 2
 SEEDS   ?= 0 1 2
 
 .PHONY: install train test demos bench clean experiment ablation plot
@@ -26,7 +30,7 @@ train: $(STAMP)
 	$(PY) -m ac3_jax.train --task $(TASK) --seed $(SEED) $(if $(PRESET),--preset $(PRESET),) $(ARGS)
 
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(PY) -m pytest tests $(ARGS)
+	JAX_PLATFORMS=cpu $(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile $(ARGS)
 
 demos: $(STAMP)
 	$(PY) -m envs.demos --task $(TASK) --out demos/$(TASK).npz $(ARGS)

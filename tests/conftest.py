@@ -8,6 +8,10 @@ new for every session and removed at its end, so nothing compiled by another ver
 is ever reused. Tests that need their own cache (``experiments.run.compile_cache``) swap it in
 and restore this one; subprocesses do not inherit it (it is set through ``jax.config``, not the
 environment). ``AC3_TEST_NO_CACHE=1`` turns it off.
+
+Under pytest-xdist (``make test`` runs two workers, ``--dist loadfile``) the controller makes the
+folder and the workers share it: it names it in ``AC3_TEST_XLA_CACHE`` before they start. Two
+workers writing the same entry at once is harmless: JAX treats an unreadable entry as a miss.
 """
 
 import os
@@ -15,21 +19,29 @@ import shutil
 import tempfile
 
 _DIR = None
+_OWNER = False
+_ENV = "AC3_TEST_XLA_CACHE"
 
 
 def pytest_configure(config):
-    global _DIR
+    global _DIR, _OWNER
     if os.environ.get("AC3_TEST_NO_CACHE") == "1":
         return
     import jax
 
-    _DIR = tempfile.mkdtemp(prefix="ac3-test-xla-cache-")
+    worker = hasattr(config, "workerinput")
+    if worker and os.environ.get(_ENV):
+        _DIR = os.environ[_ENV]
+    else:
+        _DIR = tempfile.mkdtemp(prefix="ac3-test-xla-cache-")
+        _OWNER = True
+        os.environ[_ENV] = _DIR  # for xdist workers, started after this hook
     jax.config.update("jax_compilation_cache_dir", _DIR)
     # only programs that take a while to compile: small ones are cheaper to rebuild than to store
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def pytest_unconfigure(config):
-    if _DIR is not None:
+    if _DIR is not None and _OWNER:
         shutil.rmtree(_DIR, ignore_errors=True)
-
+        os.environ.pop(_ENV, None)
