@@ -27,6 +27,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
 
 ROW_BLOCK = 32  # bB: rows of the batch per program
 COL_BLOCK = 64  # bH (and the K step): hidden units per program
@@ -46,6 +47,15 @@ def _blocks(h_dim: int) -> int:
 
 def _interpret() -> bool:
     return jax.default_backend() != "gpu"
+
+
+# Triton, named: since jax 0.10 a pallas_call without compiler params lowers through Mosaic GPU
+# on NVIDIA cards (``jax_pallas_use_mosaic_gpu``), which stages every block in shared memory:
+# the [32, 512] rows and three [512, 64] weight tiles of a step need 296 kB (fwd) / 329 kB (bwd)
+# of the H100's 227 kB. Triton streams them from L2 instead. Checked off the GPU by exporting
+# for CUDA (tests/test_networks.py).
+def _compiler_params():
+    return pltriton.CompilerParams(num_warps=4, num_stages=1)
 
 
 def _sigmoid(x):  # written out: only exp is needed from the Triton lowering
@@ -103,6 +113,7 @@ def _fwd_step(h, w, xi2, b_hn, t: int, dtype, keep: bool):
         in_specs=[row, *w_spec, *x_spec, b_spec],
         out_specs=[tile] * n_out,
         interpret=_interpret(),
+        compiler_params=_compiler_params(),
         name="gru_fwd_step",
     )(h, w, w, w, xi2, xi2, xi2, b_hn)
     return out
@@ -163,6 +174,7 @@ def _bwd_step(g, go2, t: int, saved, w_t):
         in_specs=[row, go_spec, row, row, row, row, row, *w_spec],
         out_specs=[tile, row, row, row, row],
         interpret=_interpret(),
+        compiler_params=_compiler_params(),
         name="gru_bwd_step",
     )(g, go2, *saved, w_t, w_t, w_t)
 

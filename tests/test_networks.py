@@ -209,6 +209,23 @@ def test_pallas_gru_matches_numpy_and_the_custom_gru(monkeypatch):
         np.testing.assert_allclose(p, c, rtol=1e-3, atol=1e-3 * float(jnp.abs(c).max()))
 
 
+def test_pallas_gru_lowers_to_triton_for_cuda(monkeypatch):
+    """Lowered for CUDA (no GPU needed), each step each way is one Triton kernel: C forward and
+    C backward calls, none through Mosaic GPU (jax's default for a pallas_call without compiler
+    params, which needs more shared memory per step than an H100 has at width 512)."""
+    from ac3_jax import gru_pallas
+
+    monkeypatch.setattr(gru_pallas, "_interpret", lambda: False)
+    B, C, H = 40, 4, 64
+    xi, w, b = jnp.zeros((B, C, 3 * H)), jnp.zeros((H, 3 * H)), jnp.zeros((H,))
+    loss = lambda xi, w, b: gru_pallas.gru_recurrence_pallas(xi, w, b, jnp.bfloat16).sum()
+    txt = jax.jit(jax.grad(loss, (0, 1, 2))).trace(xi, w, b).lower(
+        lowering_platforms=("cuda",)).as_text()
+    assert txt.count("__gpu$xla.gpu.triton") == 2 * C
+    assert txt.count('name = "gru_fwd_step"') == C and txt.count('name = "gru_bwd_step"') == C
+    assert "mosaic" not in txt.lower()
+
+
 def test_pallas_gru_needs_a_width_of_16s():
     from ac3_jax.config import NetworkConfig, TrainConfig, validate
     with pytest.raises(ValueError, match=r"network\.gru=24 with network\.gru_impl='pallas'; allowed: a multiple of 16"):
