@@ -29,8 +29,11 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
+# The tile, read when a step is traced (experiments/bench/train_throughput.py's
+# ``pallas.rows`` / ``pallas.cols`` / ``pallas.warps`` variant options set them per variant).
 ROW_BLOCK = 32  # bB: rows of the batch per program
 COL_BLOCK = 64  # bH (and the K step): hidden units per program
+NUM_WARPS = 4  # Triton warps per program
 
 
 def _blocks(h_dim: int) -> int:
@@ -55,7 +58,7 @@ def _interpret() -> bool:
 # of the H100's 227 kB. Triton streams them from L2 instead. Checked off the GPU by exporting
 # for CUDA (tests/test_networks.py).
 def _compiler_params():
-    return pltriton.CompilerParams(num_warps=4, num_stages=1)
+    return pltriton.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
 
 
 def _sigmoid(x):  # written out: only exp is needed from the Triton lowering

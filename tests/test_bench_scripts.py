@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--small", "--task", "probe_countdown", "--preset", "smoke", "--batch-sizes", "16",
          "--no-iteration", "--updates", "10", "--repeats", "2"]
@@ -96,3 +98,17 @@ def test_update_breakdown_pixels_and_view_tower_option(tmp_path):
     assert [(r["variant"].split(":")[-1], r["piece"]) for r in rows] == [
         ("network.view_towers=loop", "encoder_fwd"), ("network.view_towers=loop", "random_shift")]
     assert all(r["ms"] > 0 and r["kernels"] > 0 for r in rows)
+
+
+def test_pallas_tile_variant_options_parse_and_are_refused_without_pallas():
+    sys.path.insert(0, str(ROOT))
+    from experiments.bench.train_throughput import parse_variant
+
+    dtype, fused, extra = parse_variant("bfloat16:fused:network.gru_impl=pallas,pallas.rows=16,pallas.warps=8")
+    assert (dtype, fused) == ("bfloat16", True)
+    assert extra["network"] == {"gru_impl": "pallas"} and extra["pallas"] == {"ROW_BLOCK": 16, "NUM_WARPS": 8}
+    assert parse_variant("float32:fused")[2]["pallas"] == {}
+    with pytest.raises(SystemExit, match="Pallas tile without network.gru_impl=pallas"):
+        parse_variant("bfloat16:fused:pallas.cols=32")
+    with pytest.raises(SystemExit, match=r"pallas.rows='48'.*allowed: 16, 32, 64"):
+        parse_variant("bfloat16:fused:network.gru_impl=pallas,pallas.rows=48")

@@ -209,13 +209,20 @@ def test_pallas_gru_matches_numpy_and_the_custom_gru(monkeypatch):
         np.testing.assert_allclose(p, c, rtol=1e-3, atol=1e-3 * float(jnp.abs(c).max()))
 
 
-def test_pallas_gru_lowers_to_triton_for_cuda(monkeypatch):
+@pytest.mark.parametrize("rows,cols,warps", [(32, 64, 4), (16, 32, 2)])
+def test_pallas_gru_lowers_to_triton_for_cuda(monkeypatch, rows, cols, warps):
     """Lowered for CUDA (no GPU needed), each step each way is one Triton kernel: C forward and
     C backward calls, none through Mosaic GPU (jax's default for a pallas_call without compiler
-    params, which needs more shared memory per step than an H100 has at width 512)."""
+    params, which needs more shared memory per step than an H100 has at width 512); the grid
+    and warps follow the module's tile (the bench's pallas.* variant options set it)."""
+    import re
+
     from ac3_jax import gru_pallas
 
     monkeypatch.setattr(gru_pallas, "_interpret", lambda: False)
+    monkeypatch.setattr(gru_pallas, "ROW_BLOCK", rows)
+    monkeypatch.setattr(gru_pallas, "COL_BLOCK", cols)
+    monkeypatch.setattr(gru_pallas, "NUM_WARPS", warps)
     B, C, H = 40, 4, 64
     xi, w, b = jnp.zeros((B, C, 3 * H)), jnp.zeros((H, 3 * H)), jnp.zeros((H,))
     loss = lambda xi, w, b: gru_pallas.gru_recurrence_pallas(xi, w, b, jnp.bfloat16).sum()
@@ -224,6 +231,9 @@ def test_pallas_gru_lowers_to_triton_for_cuda(monkeypatch):
     assert txt.count("__gpu$xla.gpu.triton") == 2 * C
     assert txt.count('name = "gru_fwd_step"') == C and txt.count('name = "gru_bwd_step"') == C
     assert "mosaic" not in txt.lower()
+    grids = set(re.findall(r"grid_x = (\d+) : i32, grid_y = (\d+) : i32", txt))
+    assert grids == {(str(-(-B // rows)), str(H // cols))}
+    assert set(re.findall(r"num_warps = (\d+) : i32", txt)) == {str(warps)}
 
 
 def test_pallas_gru_needs_a_width_of_16s():

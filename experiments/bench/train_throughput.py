@@ -91,7 +91,11 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
 
 VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_joint_pass": ("true", "false"),
                    "network.gru_impl": ("autodiff", "custom", "pallas"),
-                   "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic")}
+                   "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic"),
+                   # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)
+                   "pallas.rows": ("16", "32", "64"), "pallas.cols": ("16", "32", "64", "128"),
+                   "pallas.warps": ("1", "2", "4", "8")}
+PALLAS_TILE = {"pallas.rows": "ROW_BLOCK", "pallas.cols": "COL_BLOCK", "pallas.warps": "NUM_WARPS"}
 
 
 def parse_variant(v: str) -> tuple[str, bool, dict]:
@@ -102,7 +106,7 @@ def parse_variant(v: str) -> tuple[str, bool, dict]:
     if dtype not in ("float32", "bfloat16") or order not in ("fused", "sequential"):
         raise SystemExit(f"--variants: {v!r} is not DTYPE:ORDER[:FIELD=VALUE,...] with DTYPE in "
                          "(float32, bfloat16) and ORDER in (fused, sequential)")
-    extra = {"agent": {}, "network": {}}
+    extra = {"agent": {}, "network": {}, "pallas": {}}
     for item in (parts[2].split(",") if len(parts) > 2 and parts[2] else []):
         key, _, val = item.partition("=")
         if key not in VARIANT_OPTIONS:
@@ -110,7 +114,12 @@ def parse_variant(v: str) -> tuple[str, bool, dict]:
         if val not in VARIANT_OPTIONS[key]:
             raise SystemExit(f"--variants: {key}={val!r} in {v!r}; allowed: {', '.join(VARIANT_OPTIONS[key])}")
         group, field = key.split(".")
+        if group == "pallas":
+            extra[group][PALLAS_TILE[key]] = int(val)
+            continue
         extra[group][field] = (val == "true") if VARIANT_OPTIONS[key] == ("true", "false") else val
+    if extra["pallas"] and extra["network"].get("gru_impl") != "pallas":
+        raise SystemExit(f"--variants: {v!r} sets the Pallas tile without network.gru_impl=pallas")
     return dtype, order == "fused", extra
 
 
@@ -158,7 +167,12 @@ def main():
                "update_only": [], "iteration": None}
     variants = [parse_variant(v) for v in args.variants]
     preset_cfg = load_preset(args.preset)
+    from ac3_jax import gru_pallas
+
+    tile0 = {k: getattr(gru_pallas, k) for k in PALLAS_TILE.values()}
     for vi, (dtype, fused, extra) in enumerate(variants):
+        for k, val in {**tile0, **extra["pallas"]}.items():  # read when the update is traced
+            setattr(gru_pallas, k, val)
         sizes = args.batch_sizes if vi == 0 or args.variant_batch_sizes is None else args.variant_batch_sizes
         for bs in sizes:
             base_agent = small.get("agent", preset_cfg.agent)
@@ -180,7 +194,9 @@ def main():
                 ts = unstack(r.pop("ts"), 0) if S > 1 else r.pop("ts")
                 row = {"batch_size": bs, "dtype": dtype, "update_order": "fused" if fused else "sequential",
                        "options": {f"{g}.{k}": v for g in ("agent", "network") for k, v in extra[g].items()},
-                       "gru_impl": cfg.network.gru_impl, "flat_optimizer": cfg.agent.flat_optimizer,
+                       "gru_impl": cfg.network.gru_impl,
+                       **({"pallas_tile": {k: getattr(gru_pallas, k) for k in PALLAS_TILE.values()}}
+                          if cfg.network.gru_impl == "pallas" else {}), "flat_optimizer": cfg.agent.flat_optimizer,
                        "obs": cfg.obs, "view_towers": cfg.network.view_towers,
                        "encoder_sharing": cfg.network.encoder_sharing,
                        "vmapped_seeds": S, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,

@@ -20,8 +20,11 @@ timeout "${AC3_T1:-150}" python3 experiments/bench/train_throughput.py $bench --
 echo "train_throughput rc=$?"
 # Session 14: the Pallas GRU (one kernel per step each way), in a process of its own so a
 # lowering failure cannot cost the rows above; its log comes back.
-timeout "${AC3_T0:-130}" python3 experiments/bench/train_throughput.py $bench --batch-sizes 256 \
-  --variants "$base:network.gru_impl=pallas" "$base:network.gru_impl=pallas,agent.target_in_joint_pass=true" \
+# Session 15: its tile too (rows 32 -> 16: twice the programs; cols 64 -> 32: the same), each
+# variant a compile of its own, so the first rows come back even if the later ones time out.
+p="$base:network.gru_impl=pallas"
+timeout "${AC3_T0:-200}" python3 experiments/bench/train_throughput.py $bench --batch-sizes 256 \
+  --variants "$p" "$p,pallas.rows=16" "$p,pallas.cols=32" "$p,agent.target_in_joint_pass=true" \
   --dump-hlo "$OUT/hlo/pallas" --out "$OUT/train_throughput_pallas.json" > "$OUT/train_throughput_pallas.log" 2>&1
 echo "pallas rc=$?"; tail -c 2000 "$OUT/train_throughput_pallas.log"
 # The full paper iteration (32 envs x 8 MJX steps + 256 updates) with the default update:
@@ -30,10 +33,12 @@ timeout "${AC3_T2:-140}" python3 experiments/bench/train_throughput.py --batch-s
   --updates 50 --repeats 1 --iterations 3 --goal-epochs 1 --no-collect-only \
   --out "$OUT/train_throughput_iteration.json"
 echo "iteration rc=$?"
-# The defaults add up to 150 + 130 + 140 + 130 = 550 s, inside one 600-s device call; the
-# split-K variant (no_split_k) is left for a later call.
-timeout "${AC3_T3:-130}" python3 experiments/bench/xla_flags.py --variants triton_any --timeout 120 \
-  --out "$OUT/train_throughput_xla.json" -- $bench --batch-sizes 256 --variants "$base"
-echo "xla_flags rc=$?"
+# The defaults add up to 150 + 200 + 140 = 490 s, inside one 600-s device call. The XLA flag
+# variants (triton_any, no_split_k) are off unless AC3_T3 gives them a timeout (>= 130 s).
+if [ "${AC3_T3:-0}" -gt 0 ]; then
+  timeout "$AC3_T3" python3 experiments/bench/xla_flags.py --variants triton_any --timeout 120 \
+    --out "$OUT/train_throughput_xla.json" -- $bench --batch-sizes 256 --variants "$base"
+  echo "xla_flags rc=$?"
+fi
 tar czf "$OUT/hlo.tgz" -C "$OUT" hlo && rm -rf "$OUT/hlo"
 ls -la "$OUT"
