@@ -10,8 +10,7 @@ NAME    ?=
 TASKS   ?= $(TASK)
 METHODS ?= ac3 bc
 # make test: pytest-xdist workers (0 = in-process), one test file per worker (module fixtures
-# are built once); 2 workers took the suite 1908 -> 1498 s on the 2-core CPU machine
-# (experiments/results/cpu_suite_2026-12-17/)
+# are built once); timings on the 2-core machine: experiments/results/cpu_suite_2026-12-17/
 TEST_WORKERS ?= 2
 SEEDS   ?= 0 1 2
 

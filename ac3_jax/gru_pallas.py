@@ -54,9 +54,9 @@ def _interpret() -> bool:
 
 # Triton, named: since jax 0.10 a pallas_call without compiler params lowers through Mosaic GPU
 # on NVIDIA cards (``jax_pallas_use_mosaic_gpu``), which stages every block in shared memory:
-# the [32, 512] rows and three [512, 64] weight tiles of a step need 296 kB (fwd) / 329 kB (bwd)
-# of the H100's 227 kB. Triton streams them from L2 instead. Checked off the GPU by lowering
-# for CUDA (tests/test_networks.py).
+# at B 256, H 512 a step asks for 295,944 (fwd) / 328,712 (bwd) bytes of the 232,448 there are.
+# Triton streams the blocks from L2 instead. Checked off the GPU by lowering for CUDA
+# (tests/test_networks.py, experiments/results/pallas_lowering_2026-12-17/).
 def _compiler_params():
     return pltriton.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
 

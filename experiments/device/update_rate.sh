@@ -34,7 +34,7 @@ timeout "${AC3_T2:-140}" python3 experiments/bench/train_throughput.py --batch-s
   --out "$OUT/train_throughput_iteration.json"
 echo "iteration rc=$?"
 # The defaults add up to 150 + 200 + 140 = 490 s, inside one 600-s device call. The XLA flag
-# variants (triton_any, no_split_k) are off unless AC3_T3 gives them a timeout (>= 130 s).
+# variant (triton_any) is off unless AC3_T3 gives it a timeout (>= 130 s).
 if [ "${AC3_T3:-0}" -gt 0 ]; then
   timeout "$AC3_T3" python3 experiments/bench/xla_flags.py --variants triton_any --timeout 120 \
     --out "$OUT/train_throughput_xla.json" -- $bench --batch-sizes 256 --variants "$base"
