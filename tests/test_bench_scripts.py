@@ -20,8 +20,9 @@ def test_xla_flag_variants_each_in_their_own_process(tmp_path):
     out = tmp_path / "xla.json"
     cmd = [sys.executable, str(ROOT / "experiments/bench/xla_flags.py"), "--variants", "default",
            "no_graphs", "--timeout", "300", "--out", str(out), "--", *SMALL]
+    base = os.environ.get("XLA_FLAGS", "")  # the suite's (tests/conftest.py), kept by every variant
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=900,
-                       env={**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": ""})
+                       env={**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": base})
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     res = json.loads(out.read_text())
     assert [v["variant"] for v in res["variants"]] == ["default", "no_graphs"]
@@ -31,8 +32,8 @@ def test_xla_flag_variants_each_in_their_own_process(tmp_path):
         assert row["batch_size"] == 16 and row["updates_per_s"] > 0
         assert row["kernels_per_update"] > 10  # an update is many kernels, counted from its HLO
         assert abs(row["us_per_kernel"] - 1e3 * row["ms_per_update"] / row["kernels_per_update"]) < 1e-6
-    assert res["variants"][0]["xla_flags"] == ""
-    assert res["variants"][1]["xla_flags"] == "--xla_gpu_enable_command_buffer="
+    assert res["variants"][0]["xla_flags"] == base
+    assert res["variants"][1]["xla_flags"] == f"{base} --xla_gpu_enable_command_buffer=".strip()
 
 
 def test_xla_flag_variant_that_times_out_is_recorded(tmp_path):

@@ -17,6 +17,8 @@ import pytest
 import envs
 from envs import demos as demos_mod
 from envs.experts import make_expert
+from envs.experts.common import batched_rollout
+from envs.tasks.probe import ProbeCountdown
 
 N_REACH = 4
 N_PAN = 3
@@ -53,6 +55,51 @@ def _check_demos(demos, task, max_steps, obs_sizes):
     for d in demos[1:]:
         n = min(len(a0), d.length)
         assert not np.allclose(a0[:n], d.actions[:n])
+
+
+class _ActionEnds(ProbeCountdown):
+    """Probe whose episode succeeds at the first step with action[0] > 0.5 (or at ``length``)."""
+
+    def step(self, state, action):
+        t = state.data + 1
+        return self.finish_step(state, t, self._obs(t), (action[0] > 0.5) | (t >= self.length),
+                                jnp.zeros((), bool))
+
+
+class _StopAt:
+    """Expert that ends the episode at a per-seed step in [2, 6]; actions carry the step."""
+
+    def init(self, key, state):
+        return {"stop": jax.random.randint(key, (), 2, 7)}
+
+    def act(self, c, state):
+        t = state.step + 1
+        a = jnp.stack([(t >= c["stop"]).astype(jnp.float32), t.astype(jnp.float32) / 16.0])
+        return a, c
+
+
+def test_rollout_stops_at_done_and_keeps_every_entry_before():
+    """The default rollout (a while loop that stops at the first done) records what the full
+    scan records up to ``length``, zeros after it, also under vmap with members of different
+    lengths (the finished ones frozen while the others step)."""
+    env = _ActionEnds(length=10, action_size=2)
+    keys = jax.vmap(jax.random.key)(jnp.arange(8, dtype=jnp.uint32))
+    fast = jax.device_get(batched_rollout(env, _StopAt(), 10)(keys))
+    full = jax.device_get(batched_rollout(env, _StopAt(), 10, stop_when_done=False)(keys))
+    stops = np.asarray(jax.vmap(lambda k: _StopAt().init(jax.random.split(k)[1], None)["stop"])(keys))
+    assert len(set(stops.tolist())) > 1  # the members really differ in length
+    np.testing.assert_array_equal(fast["length"], stops)
+    np.testing.assert_array_equal(full["length"], stops)
+    assert fast["episode_success"].all() and full["episode_success"].all()
+    for i, L in enumerate(stops):
+        for k in ("action", "reward", "terminated", "truncated", "success"):
+            np.testing.assert_array_equal(fast[k][i, :L], full[k][i, :L])
+            assert not fast[k][i, L:].any()  # never stepped past the end
+        np.testing.assert_array_equal(fast["obs"]["proprio"][i, : L + 1], full["obs"]["proprio"][i, : L + 1])
+        assert not fast["obs"]["proprio"][i, L + 1:].any()
+        assert full["action"][i, L:, 1].min() > 0  # the scan kept stepping
+    np.testing.assert_array_equal(fast["action"][:, :, 1][fast["action"][:, :, 1] > 0] * 16.0,
+                                  np.concatenate([np.arange(1, L + 1) for L in stops]))
 
 
 def test_reach_expert_succeeds(reach_demos):

@@ -45,7 +45,9 @@ PROBE = ProbeCountdown(length=T, action_size=16)
 
 def _actions(expert, seeds, num_steps=T):
     keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
-    out = jax.jit(jax.vmap(lambda k: rollout(PROBE, expert, k, num_steps)["action"]))(keys)
+    # the probe's episode ends at step T; the jitter tests read the action stream past it, so
+    # the rollout keeps stepping instead of stopping at the first done
+    out = jax.jit(jax.vmap(lambda k: rollout(PROBE, expert, k, num_steps, stop_when_done=False)["action"]))(keys)
     return np.asarray(out)
 
 

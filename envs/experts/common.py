@@ -50,18 +50,21 @@ def rot_z(yaw: jax.Array) -> jax.Array:
     return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def rollout(env: Env, expert: Expert, key: jax.Array, num_steps: int | None = None) -> dict[str, Any]:
+def rollout(env: Env, expert: Expert, key: jax.Array, num_steps: int | None = None,
+            stop_when_done: bool = True) -> dict[str, Any]:
     """One expert episode of ``num_steps`` (default: the task's limit) control steps, no
     auto-reset. Returns obs (dict of [T+1, ...]), action [T, A], reward [T], terminated [T],
     truncated [T], success [T], and ``length``: control steps up to and including the first
-    done (T if none). Entries past ``length`` are meaningless (the env kept stepping)."""
+    done (T if none). Entries past ``length`` are meaningless: zeros with ``stop_when_done``
+    (the default: a while loop that stops stepping at the first done; under ``vmap`` it runs
+    until every member is done, the finished ones frozen), the env's further steps without
+    (a scan over all T steps). Entries up to ``length`` are the same either way."""
     num_steps = env.max_episode_steps if num_steps is None else num_steps
     k_env, k_exp = jax.random.split(key)
     state = env.reset(k_env)
     carry = expert.init(k_exp, state)
 
-    def body(c, _):
-        s, ec = c
+    def step(s, ec):
         a, ec = expert.act(ec, s)
         s2 = env.step(s, a)
         out = {
@@ -72,9 +75,31 @@ def rollout(env: Env, expert: Expert, key: jax.Array, num_steps: int | None = No
             "truncated": s2.truncated,
             "success": s2.success,
         }
-        return (s2, ec), out
+        return s2, ec, out
 
-    _, traj = jax.lax.scan(body, (state, carry), None, length=num_steps)
+    if stop_when_done:
+        shapes = jax.eval_shape(lambda s, ec: step(s, ec)[2], state, carry)
+        bufs = jax.tree_util.tree_map(lambda x: jnp.zeros((num_steps, *x.shape), x.dtype), shapes)
+
+        def cond(c):
+            t, _, _, _, done = c
+            return jnp.logical_and(t < num_steps, jnp.logical_not(done))
+
+        def body(c):
+            t, s, ec, buf, _ = c
+            s2, ec, out = step(s, ec)
+            buf = jax.tree_util.tree_map(lambda b, o: b.at[t].set(o), buf, out)
+            done = jnp.logical_or(out["terminated"], out["truncated"]).astype(bool)
+            return t + 1, s2, ec, buf, done
+
+        start = (jnp.int32(0), state, carry, bufs, jnp.bool_(False))
+        traj = jax.lax.while_loop(cond, body, start)[3]
+    else:
+        def scan_body(c, _):
+            s2, ec, out = step(*c)
+            return (s2, ec), out
+
+        _, traj = jax.lax.scan(scan_body, (state, carry), None, length=num_steps)
     traj["obs"] = jax.tree_util.tree_map(lambda o0, o: jnp.concatenate([o0[None], o], 0), state.obs, traj["obs"])
     done = jnp.logical_or(traj["terminated"], traj["truncated"])
     first = jnp.argmax(done)
@@ -83,6 +108,6 @@ def rollout(env: Env, expert: Expert, key: jax.Array, num_steps: int | None = No
     return traj
 
 
-def batched_rollout(env: Env, expert: Expert, num_steps: int | None = None):
+def batched_rollout(env: Env, expert: Expert, num_steps: int | None = None, stop_when_done: bool = True):
     """``jit(vmap(rollout))`` over a batch of keys: f(keys[B]) -> trajectories with a leading B."""
-    return jax.jit(jax.vmap(lambda k: rollout(env, expert, k, num_steps)))
+    return jax.jit(jax.vmap(lambda k: rollout(env, expert, k, num_steps, stop_when_done)))
