@@ -89,7 +89,7 @@ def rollout(env: Env, expert: Expert, key: jax.Array, num_steps: int | None = No
             t, s, ec, buf, _ = c
             s2, ec, out = step(s, ec)
             buf = jax.tree_util.tree_map(lambda b, o: b.at[t].set(o), buf, out)
-            done = jnp.logical_or(out["terminated"], out["truncated"]).astype(bool)
+            done = jnp.logical_or(out["terminated"], out["truncated"])
             return t + 1, s2, ec, buf, done
 
         start = (jnp.int32(0), state, carry, bufs, jnp.bool_(False))

@@ -22,18 +22,22 @@ echo "train_throughput rc=$?"
 # lowering failure cannot cost the rows above; its log comes back.
 # Session 15: its tile too (rows 32 -> 16: twice the programs; cols 64 -> 32: the same), each
 # variant a compile of its own, so the first rows come back even if the later ones time out.
-p="$base:network.gru_impl=pallas"
-timeout "${AC3_T0:-200}" python3 experiments/bench/train_throughput.py $bench --batch-sizes 256 \
-  --variants "$p" "$p,pallas.rows=16" "$p,pallas.cols=32" "$p,agent.target_in_joint_pass=true" \
-  --dump-hlo "$OUT/hlo/pallas" --out "$OUT/train_throughput_pallas.json" > "$OUT/train_throughput_pallas.log" 2>&1
-echo "pallas rc=$?"; tail -c 2000 "$OUT/train_throughput_pallas.log"
+# Session 16 timed it on an H200 (results/update_rate_2026-12-17/): slower than XLA at every
+# tile, so it is off unless AC3_T0 gives it a timeout (its four variants need > 200 s).
+if [ "${AC3_T0:-0}" -gt 0 ]; then
+  p="$base:network.gru_impl=pallas"
+  timeout "$AC3_T0" python3 experiments/bench/train_throughput.py $bench --batch-sizes 256 \
+    --variants "$p" "$p,pallas.rows=16" "$p,pallas.cols=32" "$p,agent.target_in_joint_pass=true" \
+    --dump-hlo "$OUT/hlo/pallas" --out "$OUT/train_throughput_pallas.json" > "$OUT/train_throughput_pallas.log" 2>&1
+  echo "pallas rc=$?"; tail -c 2000 "$OUT/train_throughput_pallas.log"
+fi
 # The full paper iteration (32 envs x 8 MJX steps + 256 updates) with the default update:
 # env steps/s and updates/s while training (the README's number is from 2026-12-14, autodiff).
 timeout "${AC3_T2:-140}" python3 experiments/bench/train_throughput.py --batch-sizes 256 --variants "$base" \
   --updates 50 --repeats 1 --iterations 3 --goal-epochs 1 --no-collect-only \
   --out "$OUT/train_throughput_iteration.json"
 echo "iteration rc=$?"
-# The defaults add up to 150 + 200 + 140 = 490 s, inside one 600-s device call. The XLA flag
+# The defaults add up to 150 + 140 = 290 s, inside one 600-s device call. The XLA flag
 # variant (triton_any) is off unless AC3_T3 gives it a timeout (>= 130 s).
 if [ "${AC3_T3:-0}" -gt 0 ]; then
   timeout "$AC3_T3" python3 experiments/bench/xla_flags.py --variants triton_any --timeout 120 \
