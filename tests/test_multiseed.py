@@ -407,8 +407,8 @@ def test_lambda_q_ablation_is_one_vmapped_program():
                                            "--vmap-seeds"])
     (group,) = xrun.group_specs(xrun.plan(args)[1])
     assert [sp.folder for sp in group] == [f"saucepan_to_hob-ac3-lq{v}-s{s}"
-                                           for v in ("0.1", "1", "4", "16") for s in (0, 1)]
-    assert [sp.overrides["agent.lambda_q"] for sp in group[::2]] == [0.1, 1.0, 4.0, 16.0]
+                                           for v in ("0", "0.1", "1", "4", "16") for s in (0, 1)]
+    assert [sp.overrides["agent.lambda_q"] for sp in group[::2]] == [0.0, 0.1, 1.0, 4.0, 16.0]
 
 
 def test_members_that_differ_in_another_field_are_refused(setup, tmp_path):
