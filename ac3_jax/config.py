@@ -185,6 +185,13 @@ class TrainConfig:
     """Draw half of each batch from successful episodes (demos and online)."""
     demo_fraction: float = -1.0
     """Fixed fraction of each batch from the demos; < 0: uniform over demos ∪ online data."""
+    actor_demo_fraction: float = -1.0
+    """Beyond the paper: a fixed fraction of the actor's own success batch
+    (agent.actor_batch='success') drawn from the demos, the rest from successful online
+    episodes (all from one source while the other has none); < 0: the critic's rule
+    (demo_fraction, or uniform over the successful demo and online starts: the paper's B_succ).
+    Why: at CPU scale the uniform rule made that batch ~85 % the agent's own slower successes
+    (experiments/NOTES.md, reach λ_Q = 0, 2026-12-17)."""
     frame_stack: int = 4
     """Frames stacked per camera in pixel mode (BiGym: 4); ignored for state observations."""
     augment_pad: int = 4
@@ -290,6 +297,11 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(cfg.action_norm_margin >= 0, f"action_norm_margin={cfg.action_norm_margin} must be >= 0")
     need(cfg.ensemble_weight >= 0, f"ensemble_weight={cfg.ensemble_weight} must be >= 0")
     need(cfg.demo_fraction <= 1.0, f"demo_fraction={cfg.demo_fraction} must be <= 1 (< 0 for uniform)")
+    need(cfg.actor_demo_fraction <= 1.0,
+         f"actor_demo_fraction={cfg.actor_demo_fraction} must be <= 1 (< 0: the critic's rule)")
+    need(cfg.actor_demo_fraction < 0 or a.actor_batch == "success",
+         f"actor_demo_fraction={cfg.actor_demo_fraction} needs agent.actor_batch='success' "
+         f"(got {a.actor_batch!r}); allowed with 'shared': a value < 0")
     rows = cfg.buffer_size // cfg.num_envs
     need(rows >= a.chunk_len + 2, f"buffer_size={cfg.buffer_size} gives {rows} rows per env; need >= agent.chunk_len + 2 = {a.chunk_len + 2}")
     need(a.batch_size >= 1, f"agent.batch_size={a.batch_size} must be >= 1")

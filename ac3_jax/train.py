@@ -296,9 +296,11 @@ class Trainer:
             batch = replay.sample(const.demos, key, a.batch_size, a.chunk_len, n,
                                   frame_stack=self.frame_stack, n_max=n_max)
         else:
+            frac = cfg.actor_demo_fraction if success_only and cfg.actor_demo_fraction >= 0 \
+                else cfg.demo_fraction
             batch = replay.sample_mixed(
                 online, const.demos, key, a.batch_size, a.chunk_len, n,
-                demo_fraction=None if cfg.demo_fraction < 0 else cfg.demo_fraction,
+                demo_fraction=None if frac < 0 else frac,
                 success_only_fraction=1.0 if success_only else (0.5 if cfg.merged_batch else None),
                 frame_stack=self.frame_stack, tables=tables, n_max=n_max,
             )

@@ -253,7 +253,8 @@ def test_partial_plots_runs_cut_before_their_summary(tmp_path):
     assert not (g / "summary.json").exists()
 
 
-@pytest.mark.parametrize("name", ["nC", "shaping", "actor_all", "chunk_len", "lambda_q", "env_layout"])
+@pytest.mark.parametrize("name", ["nC", "shaping", "actor_all", "chunk_len", "lambda_q", "env_layout",
+                                  "actor_demo"])
 def test_ablation_variants_validate(name):
     raw = json.loads((ROOT / "experiments" / "configs" / "ablations" / f"{name}.json").read_text())
     assert isinstance(raw, list) and all(set(v) == {"label", "overrides"} for v in raw)
@@ -269,7 +270,7 @@ def test_ablation_variants_validate(name):
         a, r = cfg.agent, cfg.reward
         seen.add({"nC": (a.nstep, a.chunk_len), "chunk_len": (a.nstep, a.chunk_len),
                   "shaping": (r.shaping, r.bonus), "actor_all": a.actor_on_all,
-                  "lambda_q": a.lambda_q,
+                  "lambda_q": a.lambda_q, "actor_demo": cfg.actor_demo_fraction,
                   "env_layout": (cfg.num_envs, cfg.env_steps_per_iter, cfg.transitions_per_iter,
                                  cfg.updates_per_iter)}[name])
     assert seen == {
@@ -277,7 +278,8 @@ def test_ablation_variants_validate(name):
         "chunk_len": {(4, 4), (4, 8), (4, 16)},
         "shaping": {("none", 0.1), ("constant", 0.1), ("constant", 1.0), ("linear", 0.1)},
         "actor_all": {False, True},
-        "lambda_q": {0.1, 1.0, 4.0, 16.0},
+        "lambda_q": {0.0, 0.1, 1.0, 4.0, 16.0},
+        "actor_demo": {-1.0, 0.25, 0.5},
         # every layout keeps the paper's update-to-data ratio: 256 transitions, 256 updates
         "env_layout": {(32, 8, 256, 256), (8, 32, 256, 256), (4, 64, 256, 256)},
     }[name]

@@ -163,6 +163,8 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(reward=RewardConfig(shaping="quadratic")), "reward.shaping"),
         (dict(execution="closed"), "execution"),
         (dict(network=NetworkConfig(goal_latent="cosine")), "network.goal_latent"),
+        (dict(actor_demo_fraction=0.5), "actor_demo_fraction"),  # needs actor_batch='success'
+        (dict(actor_demo_fraction=1.5, agent=AgentConfig(actor_batch="success")), "actor_demo_fraction"),
     ],
 )
 def test_bad_config_names_field(change, field):
@@ -281,17 +283,24 @@ def test_iteration_precompiled_in_background_compiles_once(probe, tmp_path, capl
     assert strip(rows[0]) == strip(rows[1])
 
 
-def test_actor_batch_success_draws_only_successful_samples(probe, tmp_path):
-    """With every online episode marked failed, the actor's own batch comes from the demos only
-    (all successful), while the critic's batch still holds online samples."""
+def _success_batch_trainer(probe, tmp_path, iterations):
+    """A tiny trainer with the actor on its own success batch, after some iterations."""
     env, mk, demos = probe
     base = tiny_config(tmp_path, total_env_steps=64)
     cfg = dataclasses.replace(base, agent=dataclasses.replace(base.agent, actor_batch="success",
                                                               batch_size=64))
     tr = Trainer(cfg, mk, demos)
     ts, const, _ = tr.init(jax.random.PRNGKey(0))
-    for _ in range(4):
+    for _ in range(iterations):
         ts, _ = tr.iteration(ts, const)
+    return cfg, tr, ts, const
+
+
+def test_actor_batch_success_draws_only_successful_samples(probe, tmp_path):
+    """With every online episode marked failed, the actor's own batch comes from the demos only
+    (all successful), while the critic's batch still holds online samples."""
+    env, mk, demos = probe
+    cfg, tr, ts, const = _success_batch_trainer(probe, tmp_path, 4)
     online = ts.online.replace(success_table=jnp.zeros_like(ts.online.success_table))
     tables = tr._tables(online, const)
     key = jax.random.PRNGKey(3)
@@ -303,3 +312,27 @@ def test_actor_batch_success_draws_only_successful_samples(probe, tmp_path):
     train(cfg, mk, demos, log=lambda s: None)
     rows = [json.loads(l) for l in (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()]
     assert all(r["actor/b_succ"] == 64 for r in rows if r["kind"] == "train")
+
+
+def test_actor_demo_fraction_sets_the_demo_share_of_the_actor_batch_only(probe, tmp_path):
+    """train.actor_demo_fraction: with every online episode marked successful, the actor's own
+    batch takes that fraction from the demos (0 and 1 exactly, 0.25 within sampling noise),
+    while the critic's batch is the same as without it."""
+    env, mk, demos = probe
+    cfg, tr, ts, const = _success_batch_trainer(probe, tmp_path, 2)
+    online = ts.online.replace(success_table=jnp.ones_like(ts.online.success_table))
+    tables = tr._tables(online, const)
+    keys = jax.random.split(jax.random.PRNGKey(4), 8)
+    critic_ref = tr._sample(online, const, keys[0], tables)
+    for frac in (0.0, 0.25, 1.0):
+        trf = Trainer(dataclasses.replace(cfg, actor_demo_fraction=frac), mk, demos)
+        src = np.concatenate([np.asarray(trf._sample(online, const, k, tables, success_only=True).source)
+                              for k in keys])
+        share = float((src == 1).mean())
+        if frac in (0.0, 1.0):
+            assert share == frac
+        else:
+            assert abs(share - frac) < 0.08, share  # 512 draws: binomial std 0.019
+        critic_b = trf._sample(online, const, keys[0], tables)
+        for a, b in zip(jax.tree.leaves(critic_b), jax.tree.leaves(critic_ref)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
