@@ -215,6 +215,25 @@ def test_reach_miss_stats_match_a_loop():
         miss_stats(dist, np.ones((T, N), bool), max_steps)
 
 
+def test_reach_miss_execution_override_defaults_to_the_runs_own_and_refuses_bad_values():
+    import dataclasses
+
+    from ac3_jax.config import TrainConfig
+    from experiments.diagnostics.reach_misses import execution_of
+
+    own = dataclasses.replace(TrainConfig(), execution="ensemble", ensemble_weight=0.03)
+    assert execution_of(own) == ("ensemble", 0.03)
+    assert execution_of(own, "open_loop") == ("open_loop", 0.03)
+    assert execution_of(own, None, 0.2) == ("ensemble", 0.2)
+    assert execution_of(dataclasses.replace(own, execution="open_loop")) == ("open_loop", 0.03)
+    with pytest.raises(ValueError, match="--execution='chunked'; allowed: ensemble, open_loop"):
+        execution_of(own, "chunked")
+    with pytest.raises(ValueError, match="--ensemble-weight=-0.1 must be >= 0"):
+        execution_of(own, None, -0.1)
+    with pytest.raises(ValueError, match="--ensemble-weight is only used with --execution ensemble"):
+        execution_of(own, "open_loop", 0.1)
+
+
 def test_q_ascent_moves_the_chunk_uphill_within_bounds(smoke_run):
     import jax
     import jax.numpy as jnp

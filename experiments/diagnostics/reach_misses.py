@@ -15,6 +15,10 @@ critic's action gradient can fix; one whose failures stay far is a generalisatio
 the imitation (which target it heads for). Prints a table and writes JSON.
 
   python -m experiments.diagnostics.reach_misses RUN_DIR [RUN_DIR ...] --episodes 64 --out FILE.json
+
+``--execution`` / ``--ensemble-weight`` replace the run's own way of executing its chunks
+(``TrainConfig.execution``, ``ensemble_weight``) at test time, to ask whether the near-miss stall
+comes from how the chunks are executed rather than from what the actor learned.
 """
 
 from __future__ import annotations
@@ -47,17 +51,34 @@ def miss_stats(dist: np.ndarray, finished_by: np.ndarray, max_steps: int):
     return closest, best, final, length < max_steps
 
 
-def misses(run_dir: Path, episodes: int, seed: int) -> dict:
+EXECUTIONS = ("ensemble", "open_loop")
+
+
+def execution_of(cfg, execution: str | None = None, ensemble_weight: float | None = None):
+    """The (execution, ensemble_weight) to evaluate with: the run's own unless overridden."""
+    exe = cfg.execution if execution is None else execution
+    w = cfg.ensemble_weight if ensemble_weight is None else float(ensemble_weight)
+    if exe not in EXECUTIONS:
+        raise ValueError(f"--execution={exe!r}; allowed: {', '.join(EXECUTIONS)}")
+    if not (w >= 0):
+        raise ValueError(f"--ensemble-weight={w} must be >= 0")
+    if ensemble_weight is not None and exe != "ensemble":
+        raise ValueError(f"--ensemble-weight is only used with --execution ensemble (got {exe!r})")
+    return exe, w
+
+
+def misses(run_dir: Path, episodes: int, seed: int, execution: str | None = None,
+           ensemble_weight: float | None = None) -> dict:
     r = qdiag.restore_latest(run_dir)
     cfg = r.cfg
     if cfg.task != "reach_target_dual":
         raise ValueError(f"run {run_dir}: task is {cfg.task!r}; this diagnostic needs reach_target_dual")
+    exe, w = execution_of(cfg, execution, ensemble_weight)
     env = r.trainer.benv.env
     from envs.core import BatchEnv
 
     benv = BatchEnv(env, episodes)
-    ev = make_evaluator(benv, r.trainer.agent, cfg.execution, cfg.ensemble_weight,
-                        cfg.agent.chunk_len, record=True)
+    ev = make_evaluator(benv, r.trainer.agent, exe, w, cfg.agent.chunk_len, record=True)
     out = jax.device_get(ev(r.ts.agent.actor, r.const.obs_norm, jax.random.PRNGKey(seed), r.const.act_norm))
     data, fin = out["trajectory"], np.asarray(out["finished_by"])  # [T, N, ...], [T, N]
     errs = jax.vmap(jax.vmap(env.wrist_errors))(data)  # [T, N, 2, 3]
@@ -73,6 +94,7 @@ def misses(run_dir: Path, episodes: int, seed: int) -> dict:
 
     return {
         "run": str(run_dir), "step": r.step, "episodes": episodes, "seed": seed,
+        "execution": exe, "ensemble_weight": w,
         "success_rate": float(success.mean()), "eval_success_rate": float(out["eval/success_rate"]),
         "closest_fail": q(closest[fails]), "final_fail": q(final[fails]),
         "best_left_fail": q(best[fails, 0]), "best_right_fail": q(best[fails, 1]),
@@ -87,13 +109,17 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=64)
     ap.add_argument("--seed", type=int, default=12345)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--execution", default=None, choices=EXECUTIONS,
+                    help="execute the chunks this way instead of the run's own")
+    ap.add_argument("--ensemble-weight", type=float, default=None,
+                    help="temporal-ensemble weight instead of the run's own (with ensemble execution)")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {a.episodes}")
-    res = [misses(Path(d), a.episodes, a.seed) for d in a.runs]
+    res = [misses(Path(d), a.episodes, a.seed, a.execution, a.ensemble_weight) for d in a.runs]
     for x in res:
         c = x["closest_fail"]
-        print(f"{Path(x['run']).name} @ {x['step']}: success {x['success_rate']:.3f} "
+        print(f"{Path(x['run']).name} @ {x['step']} ({x['execution']}, w={x['ensemble_weight']:g}): success {x['success_rate']:.3f} "
               f"(evaluator {x['eval_success_rate']:.3f}); failures n={c['n']}"
               + (f" closest median {c['median']:.3f} m (p10 {c['p10']:.3f}, p90 {c['p90']:.3f}),"
                  f" within 0.15 m: {x['fail_within_5cm_of_line']:.2f}, final median {x['final_fail']['median']:.3f}"
