@@ -29,6 +29,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from ac3_jax.ensemble import MODES as EXECUTIONS
 from ac3_jax.evaluate import make_evaluator
 from experiments.notebooks import qdiag
 
@@ -49,9 +50,6 @@ def miss_stats(dist: np.ndarray, finished_by: np.ndarray, max_steps: int):
     length = alive.sum(0)
     final = dist.max(-1)[length - 1, np.arange(dist.shape[1])]
     return closest, best, final, length < max_steps
-
-
-EXECUTIONS = ("ensemble", "open_loop")
 
 
 def execution_of(cfg, execution: str | None = None, ensemble_weight: float | None = None):
