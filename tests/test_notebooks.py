@@ -219,7 +219,7 @@ def test_reach_miss_execution_override_defaults_to_the_runs_own_and_refuses_bad_
     import dataclasses
 
     from ac3_jax.config import TrainConfig
-    from experiments.diagnostics.reach_misses import execution_of
+    from experiments.diagnostics.reach_misses import execution_of, execution_record
 
     own = dataclasses.replace(TrainConfig(), execution="ensemble", ensemble_weight=0.03)
     assert execution_of(own) == ("ensemble", 0.03)
@@ -232,6 +232,9 @@ def test_reach_miss_execution_override_defaults_to_the_runs_own_and_refuses_bad_
         execution_of(own, None, -0.1)
     with pytest.raises(ValueError, match="--ensemble-weight is only used with --execution ensemble"):
         execution_of(own, "open_loop", 0.1)
+    # the weight open loop does not use is not recorded as if it had been
+    assert execution_record(*execution_of(own, "open_loop")) == {"execution": "open_loop", "ensemble_weight": None}
+    assert execution_record(*execution_of(own)) == {"execution": "ensemble", "ensemble_weight": 0.03}
 
 
 def test_q_ascent_moves_the_chunk_uphill_within_bounds(smoke_run):

@@ -65,6 +65,11 @@ def execution_of(cfg, execution: str | None = None, ensemble_weight: float | Non
     return exe, w
 
 
+def execution_record(exe: str, w: float) -> dict:
+    """What the JSON records of the execution: the weight only where the ensemble used it."""
+    return {"execution": exe, "ensemble_weight": w if exe == "ensemble" else None}
+
+
 def misses(run_dir: Path, episodes: int, seed: int, execution: str | None = None,
            ensemble_weight: float | None = None) -> dict:
     r = qdiag.restore_latest(run_dir)
@@ -92,7 +97,7 @@ def misses(run_dir: Path, episodes: int, seed: int, execution: str | None = None
 
     return {
         "run": str(run_dir), "step": r.step, "episodes": episodes, "seed": seed,
-        "execution": exe, "ensemble_weight": w,
+        **execution_record(exe, w),
         "success_rate": float(success.mean()), "eval_success_rate": float(out["eval/success_rate"]),
         "closest_fail": q(closest[fails]), "final_fail": q(final[fails]),
         "best_left_fail": q(best[fails, 0]), "best_right_fail": q(best[fails, 1]),
@@ -117,7 +122,8 @@ def main(argv=None):
     res = [misses(Path(d), a.episodes, a.seed, a.execution, a.ensemble_weight) for d in a.runs]
     for x in res:
         c = x["closest_fail"]
-        print(f"{Path(x['run']).name} @ {x['step']} ({x['execution']}, w={x['ensemble_weight']:g}): success {x['success_rate']:.3f} "
+        how = x["execution"] + ("" if x["ensemble_weight"] is None else f", w={x['ensemble_weight']:g}")
+        print(f"{Path(x['run']).name} @ {x['step']} ({how}): success {x['success_rate']:.3f} "
               f"(evaluator {x['eval_success_rate']:.3f}); failures n={c['n']}"
               + (f" closest median {c['median']:.3f} m (p10 {c['p10']:.3f}, p90 {c['p90']:.3f}),"
                  f" within 0.15 m: {x['fail_within_5cm_of_line']:.2f}, final median {x['final_fail']['median']:.3f}"
