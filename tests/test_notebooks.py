@@ -237,6 +237,40 @@ def test_reach_miss_execution_override_defaults_to_the_runs_own_and_refuses_bad_
     assert execution_record(*execution_of(own)) == {"execution": "ensemble", "ensemble_weight": 0.03}
 
 
+def test_reach_action_saturation_and_offset_bins_match_a_loop():
+    from experiments.diagnostics.reach_actions import AXES, saturation, success_by_offset
+
+    rng = np.random.default_rng(0)
+    T, N, A, last, thr = 12, 7, 3, 4, 0.9
+    first = rng.uniform(-1, 1, (T, N, A))
+    length = np.array([12, 3, 9, 1, 12, 6, 10])
+    mask = np.array([1, 1, 0, 1, 0, 1, 0], bool)
+    hits, count = np.zeros(A), 0
+    for n in range(N):
+        if not mask[n]:
+            continue
+        for t in range(max(0, length[n] - last), length[n]):
+            hits += np.abs(first[t, n]) > thr
+            count += 1
+    np.testing.assert_allclose(saturation(first, length, mask, last, thr), hits / count)
+    assert saturation(first, length, np.zeros(N, bool), last, thr) is None
+    with pytest.raises(ValueError, match="last=0 must be >= 1"):
+        saturation(first, length, mask, 0, thr)
+
+    offsets = rng.uniform(-0.1, 0.1, (40, 6))
+    success = rng.uniform(size=40) < 0.6
+    got = success_by_offset(offsets, success, 0.033)
+    for k, ax in enumerate(AXES):
+        for b, lo, hi in (("low", -1, -0.033), ("mid", -0.033, 0.033), ("high", 0.033, 1)):
+            sel = [i for i in range(40) if (offsets[i, k] < hi if b == "low" else offsets[i, k] > lo if b == "high"
+                                            else -0.033 <= offsets[i, k] <= 0.033)]
+            assert got[ax][b]["n"] == len(sel)
+            want = None if not sel else float(np.mean([success[i] for i in sel]))
+            assert got[ax][b]["success"] == (None if want is None else pytest.approx(want))
+    with pytest.raises(ValueError, match="edge=0 must be > 0"):
+        success_by_offset(offsets, success, 0)
+
+
 def test_q_ascent_moves_the_chunk_uphill_within_bounds(smoke_run):
     import jax
     import jax.numpy as jnp
