@@ -14,7 +14,7 @@ failures come):
     per axis of each target (left x, y, z, right x, y, z), in three bins: below ``-edge``,
     between, above ``+edge`` (the offsets are U(-0.1, 0.1), so ``edge`` = 0.033 gives thirds).
 
-Restores the run's checkpoint (``qdiag.restore_latest``), evaluates on ``--episodes`` fresh
+Restores the run's checkpoint and evaluates (``reach_misses.evaluate_recorded``) on ``--episodes`` fresh
 resets with the run's own execution (PRNG seed ``--seed``, the same resets as ``reach_misses``).
 
   python -m experiments.diagnostics.reach_actions RUN_DIR [RUN_DIR ...] --out FILE.json
@@ -29,8 +29,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ac3_jax.evaluate import make_evaluator
-from experiments.notebooks import qdiag
+from experiments.diagnostics.reach_misses import evaluate_recorded
 
 AXES = ("left_x", "left_y", "left_z", "right_x", "right_y", "right_z")
 
@@ -68,17 +67,10 @@ def success_by_offset(offsets: np.ndarray, success: np.ndarray, edge: float) -> 
 
 def analyse(run_dir: Path, episodes: int, seed: int, last: int, threshold: float,
             edge: float) -> dict:
-    r = qdiag.restore_latest(run_dir)
-    cfg = r.cfg
-    if cfg.task != "reach_target_dual":
-        raise ValueError(f"run {run_dir}: task is {cfg.task!r}; this diagnostic needs reach_target_dual")
-    from envs.core import BatchEnv
     from envs.tasks.reach_target_dual import TARGET_NOMINAL
 
+    r, exe, _, out = evaluate_recorded(run_dir, episodes, seed)
     env, agent = r.trainer.benv.env, r.trainer.agent
-    benv = BatchEnv(env, episodes)
-    ev = make_evaluator(benv, agent, cfg.execution, cfg.ensemble_weight, cfg.agent.chunk_len, record=True)
-    out = jax.device_get(ev(r.ts.agent.actor, r.const.obs_norm, jax.random.PRNGKey(seed), r.const.act_norm))
     data, fin = out["trajectory"], np.asarray(out["finished_by"])  # [T, N, ...], [T, N]
     T, N = fin.shape
     flat = jax.tree.map(lambda x: x.reshape((T * N,) + x.shape[2:]), data)
@@ -93,7 +85,7 @@ def analyse(run_dir: Path, episodes: int, seed: int, last: int, threshold: float
            (("failed", ~success), ("successful", success))}
     return {
         "run": str(run_dir), "step": r.step, "episodes": episodes, "seed": seed,
-        "execution": cfg.execution, "success_rate": float(success.mean()),
+        "execution": exe, "success_rate": float(success.mean()),
         "eval_success_rate": float(out["eval/success_rate"]),
         "last": last, "threshold": threshold, "edge": edge,
         "saturated_share": {k: None if v is None else v.tolist() for k, v in sat.items()},

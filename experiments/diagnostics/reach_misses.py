@@ -70,19 +70,28 @@ def execution_record(exe: str, w: float) -> dict:
     return {"execution": exe, "ensemble_weight": w if exe == "ensemble" else None}
 
 
-def misses(run_dir: Path, episodes: int, seed: int, execution: str | None = None,
-           ensemble_weight: float | None = None) -> dict:
+def evaluate_recorded(run_dir: Path, episodes: int, seed: int, execution: str | None = None,
+                      ensemble_weight: float | None = None):
+    """A reach run's latest checkpoint evaluated on ``episodes`` fresh resets (PRNG ``seed``)
+    with its env data recorded: (restored run, execution, weight, evaluator output). Shared by
+    this diagnostic and ``reach_actions``."""
     r = qdiag.restore_latest(run_dir)
     cfg = r.cfg
     if cfg.task != "reach_target_dual":
         raise ValueError(f"run {run_dir}: task is {cfg.task!r}; this diagnostic needs reach_target_dual")
     exe, w = execution_of(cfg, execution, ensemble_weight)
-    env = r.trainer.benv.env
     from envs.core import BatchEnv
 
-    benv = BatchEnv(env, episodes)
+    benv = BatchEnv(r.trainer.benv.env, episodes)
     ev = make_evaluator(benv, r.trainer.agent, exe, w, cfg.agent.chunk_len, record=True)
     out = jax.device_get(ev(r.ts.agent.actor, r.const.obs_norm, jax.random.PRNGKey(seed), r.const.act_norm))
+    return r, exe, w, out
+
+
+def misses(run_dir: Path, episodes: int, seed: int, execution: str | None = None,
+           ensemble_weight: float | None = None) -> dict:
+    r, exe, w, out = evaluate_recorded(run_dir, episodes, seed, execution, ensemble_weight)
+    env = r.trainer.benv.env
     data, fin = out["trajectory"], np.asarray(out["finished_by"])  # [T, N, ...], [T, N]
     errs = jax.vmap(jax.vmap(env.wrist_errors))(data)  # [T, N, 2, 3]
     dist = np.linalg.norm(np.asarray(errs), axis=-1)  # [T, N, 2]
