@@ -381,9 +381,29 @@ class Agent:
         return self._finish(state, actor, actor_opt, critic, critic_opt), metrics
 
     # ---- acting --------------------------------------------------------------------------------
-    def act(self, params, obs: Obs, key: jax.Array, explore: bool) -> jax.Array:
-        """Chunk [B, C, A] for normalised obs; exploration adds clip(N(0, σ), −c, c) to the chunk."""
+    def ascend_chunk(self, critic_params, obs: Obs, chunk: jax.Array, steps: int,
+                     eta: float | jax.Array) -> jax.Array:
+        """``chunk`` [B, C, A] after ``steps`` steps of normalised ascent on min_i Q_i(obs, ·):
+        A <- clip(A + eta · g / rms(g), −1, 1), g = ∂ min_i Q_i / ∂A per sample, rms over the
+        chunk's C·A entries. ``critic_params``: ``critic_view(state)``; ``eta`` may be traced."""
+        def min_q(a):  # samples are independent: the grad of the sum is each sample's grad
+            return self.critic_apply(critic_params, obs, a).min(0).sum()
+
+        def step(a, _):
+            g = jax.grad(min_q)(a)
+            rms = jnp.sqrt(jnp.mean(g**2, axis=(-2, -1), keepdims=True)) + 1e-12
+            return jnp.clip(a + eta * g / rms, -1.0, 1.0), None
+
+        chunk, _ = jax.lax.scan(step, chunk, None, length=int(steps))
+        return chunk
+
+    def act(self, params, obs: Obs, key: jax.Array, explore: bool, critic=None) -> jax.Array:
+        """Chunk [B, C, A] for normalised obs; exploration adds clip(N(0, σ), −c, c) to the chunk.
+        With ``critic`` (``critic_view(state)``) and ``cfg.act_ascent_steps`` > 0 the actor's chunk
+        is first moved up the critic (``ascend_chunk``); without it, the actor alone."""
         chunk = self.actor_apply(params, obs)
+        if critic is not None and self.cfg.act_ascent_steps > 0:
+            chunk = self.ascend_chunk(critic, obs, chunk, self.cfg.act_ascent_steps, self.cfg.act_ascent_eta)
         if explore:
             noise = jnp.clip(
                 self.cfg.explore_noise * jax.random.normal(key, chunk.shape),

@@ -85,6 +85,15 @@ class AgentConfig:
     explore_noise: float = 0.01
     """σ of the exploration noise added to the whole chunk."""
     explore_noise_clip: float = 0.1
+    act_ascent_steps: int = 0
+    """Beyond the paper: while collecting, move the actor's chunk by this many steps of
+    normalised gradient ascent on min_i Q_i(s, ·) before the exploration noise,
+    A <- clip(A + act_ascent_eta · g / rms(g), -1, 1) (rms over the chunk's C·A entries), so
+    the online data holds successes where the actor alone falls short (test-time ascent lifts
+    the reach policies: experiments/results/reach_cpu_qascent_2026-12-17/). Evaluation runs the
+    actor alone. 0: off, the paper. Needs method 'ac3' (a critic)."""
+    act_ascent_eta: float = 0.03
+    """Step per action entry of ``act_ascent_steps``, in the agent's [-1, 1] units."""
     actor_on_all: bool = False
     """Ablation: train the actor on all transitions instead of successful ones only."""
     q_on_all: bool = False
@@ -245,7 +254,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(0.0 < a.gamma <= 1.0, f"agent.gamma={a.gamma} must be in (0, 1]")
     need(0.0 < a.tau <= 1.0, f"agent.tau={a.tau} must be in (0, 1]")
     for name in ("actor_lr", "critic_lr", "weight_decay", "lambda_bc", "lambda_q", "target_noise",
-                 "target_noise_clip", "explore_noise", "explore_noise_clip", "max_grad_norm"):
+                 "target_noise_clip", "explore_noise", "explore_noise_clip", "max_grad_norm",
+                 "act_ascent_steps", "act_ascent_eta"):
         v = getattr(a, name)
         need(v >= 0, f"agent.{name}={v} must be >= 0")
     need(cfg.network.dtype in ("float32", "bfloat16"), f"network.dtype={cfg.network.dtype!r}; allowed: 'float32', 'bfloat16'")
@@ -271,6 +281,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          "agent.actor_on_all=True needs agent.actor_batch='shared' (a success-only actor batch has no other transitions)")
     need(not (a.q_on_all and a.actor_batch == "success"),
          "agent.q_on_all=True needs agent.actor_batch='shared' (a success-only actor batch has no other transitions)")
+    need(a.act_ascent_steps == 0 or cfg.method == "ac3",
+         f"agent.act_ascent_steps={a.act_ascent_steps} needs method='ac3' (method={cfg.method!r} has no critic)")
     need(a.bc_reduction in ("mean", "sum"), f"agent.bc_reduction={a.bc_reduction!r}; allowed: 'mean', 'sum'")
     need(r.shaping in ("none", "constant", "linear"), f"reward.shaping={r.shaping!r}; allowed: 'none', 'constant', 'linear'")
     for name in ("anchor_interval", "goal_resamples", "goal_epochs", "goal_batch", "negs_per_pos"):

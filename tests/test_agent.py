@@ -413,3 +413,38 @@ def test_q_on_all_needs_the_shared_actor_batch():
     with pytest.raises(ValueError, match="agent.q_on_all.*actor_batch"):
         validate(TrainConfig(agent=AgentConfig(q_on_all=True, actor_batch="success")))
     validate(TrainConfig(agent=AgentConfig(q_on_all=True, actor_batch="shared")))
+
+
+def test_act_ascent_matches_a_per_sample_loop_and_raises_min_q():
+    """agent.act_ascent_steps: the collected chunk is the actor's moved up min-Q, each sample on
+    its own (a loop over samples with its own gradient, normalisation and clip as reference);
+    0 steps or no critic is the actor alone."""
+    steps, eta = 3, 0.05
+    agent = _agent(act_ascent_steps=steps, act_ascent_eta=eta)
+    batch = _batch(jax.random.PRNGKey(0))
+    state = agent.init(jax.random.PRNGKey(1), batch.obs)
+    critic = agent.critic_view(state)
+    key = jax.random.PRNGKey(2)
+    pi = np.asarray(agent.actor_apply(state.actor, batch.obs))
+    got = np.asarray(jax.jit(lambda o: agent.act(state.actor, o, key, explore=False, critic=critic))(batch.obs))
+    assert got.shape == (N, C, A) and got.dtype == np.float32
+    np.testing.assert_array_equal(np.asarray(agent.act(state.actor, batch.obs, key, explore=False)), pi)
+    off = _agent(act_ascent_steps=0)
+    np.testing.assert_array_equal(np.asarray(off.act(state.actor, batch.obs, key, False, critic=critic)), pi)
+
+    def q1(i, a):  # min-Q of sample i alone
+        o = jax.tree.map(lambda x: x[i:i + 1], batch.obs)
+        return agent.critic_apply(critic, o, a[None]).min(0)[0]
+
+    ref = pi.copy()
+    for i in range(N):
+        a = ref[i]
+        for _ in range(steps):
+            g = np.asarray(jax.grad(lambda x: q1(i, x))(jnp.asarray(a)), np.float64)
+            a = np.clip(a + eta * g / (np.sqrt(np.mean(g**2)) + 1e-12), -1.0, 1.0).astype(np.float32)
+        ref[i] = a
+    np.testing.assert_allclose(got, ref, atol=2e-5)
+    assert np.abs(got - pi).max() > 0.5 * eta  # it moved
+    q_pi = np.array([float(q1(i, jnp.asarray(pi[i]))) for i in range(N)])
+    q_up = np.array([float(q1(i, jnp.asarray(got[i]))) for i in range(N)])
+    assert (q_up > q_pi).all(), (q_pi, q_up)

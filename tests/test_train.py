@@ -165,6 +165,8 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(network=NetworkConfig(goal_latent="cosine")), "network.goal_latent"),
         (dict(actor_demo_fraction=0.5), "actor_demo_fraction"),  # needs actor_batch='success'
         (dict(actor_demo_fraction=1.5, agent=AgentConfig(actor_batch="success")), "actor_demo_fraction"),
+        (dict(method="bc", agent=AgentConfig(act_ascent_steps=2)), "agent.act_ascent_steps"),
+        (dict(agent=AgentConfig(act_ascent_eta=-0.1)), "agent.act_ascent_eta"),
     ],
 )
 def test_bad_config_names_field(change, field):
@@ -336,3 +338,24 @@ def test_actor_demo_fraction_sets_the_demo_share_of_the_actor_batch_only(probe, 
         critic_b = trf._sample(online, const, keys[0], tables)
         for a, b in zip(jax.tree.leaves(critic_b), jax.tree.leaves(critic_ref)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_act_ascent_changes_the_collected_actions_only(probe, tmp_path):
+    """agent.act_ascent_steps > 0: one compiled iteration, finite metrics, and the first
+    collected actions differ from the same run's without ascent (same key, same initial state),
+    taken at the same observations."""
+    env, mk, demos = probe
+    online = {}
+    for s in (0, 2):
+        cfg = tiny_config(tmp_path / str(s), agent=AgentConfig(batch_size=8, chunk_len=4, nstep=2,
+                                                              act_ascent_steps=s, act_ascent_eta=0.05))
+        tr = Trainer(cfg, mk, demos)
+        ts, const, _ = tr.init(jax.random.PRNGKey(0))
+        for _ in range(2):
+            ts, m = tr.iteration(ts, const)
+        assert tr.trace_count == 1 and tr.compile_count == 1
+        assert all(np.isfinite(np.asarray(v)).all() for v in m.values())
+        online[s] = ts.online
+    for x, y in zip(jax.tree.leaves(online[0].obs), jax.tree.leaves(online[2].obs)):
+        np.testing.assert_array_equal(np.asarray(x[0]), np.asarray(y[0]))  # row 0: the first step
+    assert np.abs(np.asarray(online[0].action[0]) - np.asarray(online[2].action[0])).max() > 1e-3

@@ -41,17 +41,7 @@ class QAscentAgent:
     def act(self, params, obs, key, explore: bool):
         actor, critic, eta = params
         chunk = self.agent.actor_apply(actor, obs)
-
-        def min_q(a):  # per-sample values are independent: grad of the sum = per-sample grads
-            return self.agent.critic_apply(critic, obs, a).min(0).sum()
-
-        def step(a, _):
-            g = jax.grad(min_q)(a)
-            rms = jnp.sqrt(jnp.mean(g**2, axis=(-2, -1), keepdims=True)) + 1e-12
-            return jnp.clip(a + eta * g / rms, -1.0, 1.0), None
-
-        chunk, _ = jax.lax.scan(step, chunk, None, length=self.steps)
-        return chunk
+        return self.agent.ascend_chunk(critic, obs, chunk, self.steps, eta)
 
 
 def ascent(run_dir: Path, etas: list[float], steps: int, episodes: int, seed: int) -> dict:
