@@ -230,9 +230,9 @@ class Trainer:
         frames = ts.frames
         if self.pixels:
             frames = framestack.push(frames, obs["pixels"], es.step == 0)
-        critic = self.agent.critic_view(ts.agent) if cfg.agent.act_ascent_steps > 0 else None
+        # act uses the critic only with agent.act_ascent_steps > 0 (the evaluator passes none)
         chunk = self.agent.act(ts.agent.actor, self.policy_obs(nobs, frames), k_act, explore=True,
-                               critic=critic)
+                               critic=self.agent.critic_view(ts.agent))
         ens = ensemble.reset(ts.ensemble, es.step == 0)
         ens, action = ensemble.act(ens, chunk, cfg.execution, cfg.ensemble_weight)
         if cfg.reward.shaping != "none":
