@@ -209,6 +209,15 @@ class TrainConfig:
     """Camera resolution in pixel mode (passed to envs.make)."""
     eval_every: int = 10_000
     eval_episodes: int = 25
+    eval_ascent_steps: int = 0
+    """Beyond the paper, a diagnostic: > 0 also evaluates each checkpoint with the actor's chunk
+    moved up min_i Q_i by this many steps of ``Agent.ascend_chunk`` (same resets, metrics under
+    ``eval_ascent/``), so one run shows both the paper's actor-only score (``eval/``, the one
+    every summary and table uses) and how far its critic points beyond it (at CPU scale on reach
+    5 steps of 0.03 lifted 8 of 9 policies: experiments/results/reach_cpu_qascent_2026-12-17/).
+    Costs one more evaluation rollout per checkpoint. 0: off. Needs method 'ac3'."""
+    eval_ascent_eta: float = 0.03
+    """Step per action entry of ``eval_ascent_steps``, in the agent's [-1, 1] units."""
     video_episodes: int = 0
     """Episodes recorded as GIFs (cameras at video_size) at the final evaluation; 0: none."""
     video_size: int = 256
@@ -283,6 +292,10 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          "agent.q_on_all=True needs agent.actor_batch='shared' (a success-only actor batch has no other transitions)")
     need(a.act_ascent_steps == 0 or cfg.method == "ac3",
          f"agent.act_ascent_steps={a.act_ascent_steps} needs method='ac3' (method={cfg.method!r} has no critic)")
+    need(cfg.eval_ascent_steps >= 0, f"eval_ascent_steps={cfg.eval_ascent_steps} must be >= 0 (0: off)")
+    need(cfg.eval_ascent_eta > 0, f"eval_ascent_eta={cfg.eval_ascent_eta} must be > 0")
+    need(cfg.eval_ascent_steps == 0 or cfg.method == "ac3",
+         f"eval_ascent_steps={cfg.eval_ascent_steps} needs method='ac3' (method={cfg.method!r} has no critic)")
     need(a.bc_reduction in ("mean", "sum"), f"agent.bc_reduction={a.bc_reduction!r}; allowed: 'mean', 'sum'")
     need(r.shaping in ("none", "constant", "linear"), f"reward.shaping={r.shaping!r}; allowed: 'none', 'constant', 'linear'")
     for name in ("anchor_interval", "goal_resamples", "goal_epochs", "goal_batch", "negs_per_pos"):

@@ -17,15 +17,23 @@ from ac3_jax import ensemble, framestack
 
 
 def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_len: int,
-                   frame_stack: int = 0, record: bool = False) -> Callable[[Any, Any, jax.Array], dict]:
+                   frame_stack: int = 0, record: bool = False,
+                   ascent: tuple[int, float] | None = None) -> Callable[..., dict]:
     """``frame_stack`` > 0: pixel mode, the actor sees that many frames on the channel axis.
     ``record``: also return the env data of every step under "trajectory" ([T, N, ...]; for
-    videos) and the first-episode mask under "finished_by" ([T, N])."""
+    videos) and the first-episode mask under "finished_by" ([T, N]).
+    ``ascent`` = (steps, eta): each chunk is moved up min-Q by ``agent.ascend_chunk`` before it
+    is executed; the evaluator then takes the critic (``agent.critic_view(state)``) as a fifth
+    argument and its metrics are named ``eval_ascent/...`` instead of ``eval/...``."""
     n = benv.num_envs
     horizon = benv.env.max_episode_steps
 
-    def run(actor_params, obs_norm, key, act_norm):
+    prefix = "eval/" if ascent is None else "eval_ascent/"
+
+    def run(actor_params, obs_norm, key, act_norm, critic=None):
         """``act_norm``: the ``agent.ActionNorm`` that maps the agent's actions to the env's."""
+        if (critic is None) != (ascent is None):
+            raise ValueError("the critic is an argument exactly when the evaluator was made with ascent")
         state = benv.reset(key)
         ens = ensemble.init(n, chunk_len, benv.env.action_size)
         finished = jnp.zeros((n,), bool)
@@ -41,6 +49,8 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
                 frames = framestack.push(frames, state.obs["pixels"], state.step == 0)
                 obs = {**obs, "pixels": framestack.to_channels(frames.frames)}
             chunk = agent.act(actor_params, obs, key, explore=False)
+            if ascent is not None:
+                chunk = agent.ascend_chunk(critic, obs, chunk, ascent[0], ascent[1])
             ens = ensemble.reset(ens, state.step == 0)
             ens, action = ensemble.act(ens, chunk, execution, ensemble_weight)
             out = (state.data, finished) if record else None  # the state this step acts from
@@ -59,9 +69,9 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
             data, fin = traj  # env data before each step's action (t = 0: the reset state)
             extra = {"trajectory": data, "finished_by": fin}
         return extra | {
-            "eval/success_rate": success.mean(),
-            "eval/episode_length": jnp.where(finished, length, horizon).mean(),
-            "eval/finished_frac": finished.mean(),
+            prefix + "success_rate": success.mean(),
+            prefix + "episode_length": jnp.where(finished, length, horizon).mean(),
+            prefix + "finished_frac": finished.mean(),
         }
 
     return jax.jit(run)

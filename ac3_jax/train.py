@@ -138,9 +138,14 @@ class Trainer:
             cfg.network, use_critic=cfg.method == "ac3",
         )
         self.rows = cfg.buffer_size // cfg.num_envs
-        self.evaluator = make_evaluator(
-            make_batch_env(cfg.eval_episodes), self.agent, cfg.execution, cfg.ensemble_weight,
-            cfg.agent.chunk_len, cfg.frame_stack if self.pixels else 0,
+        eval_env = make_batch_env(cfg.eval_episodes)
+        eval_args = (self.agent, cfg.execution, cfg.ensemble_weight, cfg.agent.chunk_len,
+                     cfg.frame_stack if self.pixels else 0)
+        self.evaluator = make_evaluator(eval_env, *eval_args)
+        # eval_ascent_steps > 0: the same episodes (same key) again with critic ascent per chunk
+        self.ascent_evaluator = (
+            make_evaluator(eval_env, *eval_args, ascent=(cfg.eval_ascent_steps, cfg.eval_ascent_eta))
+            if cfg.eval_ascent_steps > 0 else None
         )
         self._iteration = jax.jit(self._iteration_impl, donate_argnums=(0,))
         self.trace_count = 0  # incremented when the iteration is (re)traced (vmapped too)
@@ -370,7 +375,11 @@ class Trainer:
         return self._iteration._cache_size()
 
     def evaluate(self, ts: TrainState, const: Constants, key: jax.Array) -> dict:
-        return self.evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm)
+        m = self.evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm)
+        if self.ascent_evaluator is not None:
+            m = m | self.ascent_evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm,
+                                          self.agent.critic_view(ts.agent))
+        return m
 
     # ---- several seeds on a leading axis (ac3_jax.multiseed) ---------------------------------
     def _vmapped_impl(self, ts: TrainState, const: Constants, hyper: Hyper | None = None):
@@ -399,7 +408,13 @@ class Trainer:
         """``evaluate`` of S stacked seeds, ``keys`` [S, 2]; metrics [S]."""
         if self._vmapped_eval is None:
             self._vmapped_eval = jax.jit(jax.vmap(self.evaluator))
-        return self._vmapped_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm)
+            if self.ascent_evaluator is not None:
+                self._vmapped_ascent_eval = jax.jit(jax.vmap(self.ascent_evaluator))
+        m = self._vmapped_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm)
+        if self.ascent_evaluator is not None:
+            m = m | self._vmapped_ascent_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm,
+                                              jax.vmap(self.agent.critic_view)(ts.agent))
+        return m
 
     def record(self, ts: TrainState, const: Constants, key: jax.Array, make_batch_env) -> dict:
         """Evaluation episodes with their per-step env data (for videos); built on first use."""
@@ -573,6 +588,9 @@ class RunLog:
         written as summary.json."""
         cfg = self.cfg
         last3 = [e["eval/success_rate"] for e in self.eval_hist[-3:]]
+        asc3 = [e["eval_ascent/success_rate"] for e in self.eval_hist[-3:] if "eval_ascent/success_rate" in e]
+        if asc3:  # eval_ascent_steps > 0: the same score with critic ascent (a diagnostic)
+            extra = {"ascent_success_last3_mean": float(np.mean(asc3)), **extra}
         summary = {
             "task": cfg.task, "method": cfg.method, "obs": cfg.obs, "seed": cfg.seed,
             "steps": step, "updates": updates, "env_steps": env_steps,

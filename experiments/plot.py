@@ -69,8 +69,13 @@ def entry_curves(grid_dir: Path, entry: dict) -> dict | None:
     succ = np.array([[e["eval/success_rate"] for e in c[:n]] for c in curves], np.float64)
     steps = np.array([[e["step"] for e in c[:n]] for c in curves], np.float64)
     wall = np.array([[e["wall_total_s"] for e in c[:n]] for c in curves], np.float64)
-    return {"steps": steps.mean(0), "wall": wall.mean(0), "mean": succ.mean(0),
-            "std": succ.std(0), "n_seeds": len(curves)}
+    out = {"steps": steps.mean(0), "wall": wall.mean(0), "mean": succ.mean(0),
+           "std": succ.std(0), "n_seeds": len(curves)}
+    key = "eval_ascent/success_rate"  # runs with eval_ascent_steps > 0 (a diagnostic)
+    if all(key in e for c in curves for e in c[:n]):
+        asc = np.array([[e[key] for e in c[:n]] for c in curves], np.float64)
+        out |= {"ascent_mean": asc.mean(0), "ascent_std": asc.std(0)}
+    return out
 
 
 def _time_unit(max_s: float) -> tuple[float, str]:
@@ -162,6 +167,9 @@ def plot_grid(grid_dir: Path, extra: tuple = (), x_axis: str = "steps",
                 ax.plot(x, c["mean"], color=col, lw=1.8, marker="o", ms=3, label=label)
                 ax.fill_between(x, c["mean"] - c["std"], c["mean"] + c["std"], color=col,
                                 alpha=0.18, lw=0)
+                if "ascent_mean" in c:  # the same checkpoints evaluated with critic ascent
+                    ax.plot(x, c["ascent_mean"], color=col, lw=1.2, ls=":", marker="^", ms=3,
+                            label=f"{e['method']} + test-time Q ascent")
             if kind == "updates":
                 ax.set_xlabel("gradient updates")
                 if items:

@@ -690,6 +690,13 @@ def _logged_device(run_dir: Path) -> str | None:
     return m.group(1) if m else None
 
 
+def ascent_last3(curve: list[dict]) -> float | None:
+    """Mean ``eval_ascent/success_rate`` of the last three evaluations (runs with
+    ``eval_ascent_steps`` > 0), or None."""
+    xs = [e["eval_ascent/success_rate"] for e in curve[-3:] if e.get("eval_ascent/success_rate") is not None]
+    return sum(xs) / len(xs) if xs else None
+
+
 def partial_record(run_dir: Path) -> dict | None:
     """Per-run numbers of a run that was cut off before its ``summary.json`` (e.g. killed by a
     device call's deadline while saving), from its evaluations so far; None without a marker or
@@ -716,6 +723,7 @@ def partial_record(run_dir: Path) -> dict | None:
         "updates": updates, "steps": step, "wall_s": float(curve[-1]["wall_total_s"]),
         "device": _logged_device(run_dir), "attempts": len(marker.get("attempts", [])) or 1,
         "eval_episodes": cfg.get("eval_episodes"), "marker": marker, "unfinished": True,
+        "ascent_success_last3_mean": ascent_last3(curve),
     }
 
 
@@ -740,6 +748,7 @@ def run_record(run_dir: Path, partial: bool = False) -> dict | None:
         "updates": s["updates"], "steps": s["steps"], "wall_s": wall, "device": s.get("device"),
         "attempts": len(marker.get("attempts", [])) or 1,
         "eval_episodes": cfg.get("eval_episodes"), "marker": marker,
+        "ascent_success_last3_mean": ascent_last3(curve),
     }
 
 
@@ -851,6 +860,10 @@ def summarize(grid_dir: Path, command: str | None = None, out_root: Path | None 
             e[f"{field}_mean"], e[f"{field}_std"] = _stats(vals)
             e[f"{field}_per_seed"] = vals
         e["final_success_per_seed"] = [r["final_success_rate"] for r in recs]
+        asc = [r["ascent_success_last3_mean"] for r in recs]
+        if any(a is not None for a in asc):  # eval_ascent_steps > 0: the diagnostic's score
+            e["ascent_success_mean"], e["ascent_success_std"] = _stats(asc)
+            e["ascent_success_per_seed"] = asc
         e["device"] = uniq[0] if len(uniq) == 1 else ("mixed: " + ", ".join(uniq) if uniq else None)
         e["devices_per_seed"] = devices
         e["eval_episodes"] = recs[0]["eval_episodes"]

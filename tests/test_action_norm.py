@@ -132,3 +132,29 @@ def test_evaluator_maps_actions_before_env_step():
 def test_bad_action_norm_names_field(tmp_path, change, field):
     with pytest.raises(ValueError, match=field):
         validate(tiny_config(tmp_path, **change))
+
+
+class ZeroActorWithAscent(ZeroActor):
+    """ZeroActor whose ``ascend_chunk`` moves every entry by steps · eta · critic (a scalar), so
+    the evaluator's ascent plumbing (steps, eta and the critic it was handed) shows in the score."""
+
+    def ascend_chunk(self, critic, obs, chunk, steps, eta):
+        return chunk + steps * eta * critic
+
+
+def test_ascent_evaluator_moves_each_chunk_with_the_critic_it_is_given():
+    env = GateOnAction(length=1)  # success iff the first env action > 0.25
+    agent = ZeroActorWithAscent(4, 2)
+    plain = make_evaluator(BatchEnv(env, 4), agent, "open_loop", 0.01, 4)
+    asc = make_evaluator(BatchEnv(env, 4), agent, "open_loop", 0.01, 4, ascent=(2, 0.1))
+    key, on, ident = jax.random.PRNGKey(0), ObsNorm(mean={}, std={}), ActionNorm.identity(2)
+    m0 = plain(None, on, key, ident)
+    assert float(m0["eval/success_rate"]) == 0.0 and not any(k.startswith("eval_ascent/") for k in m0)
+    up = asc(None, on, key, ident, jnp.float32(1.5))  # 0 + 2 · 0.1 · 1.5 = 0.3 > 0.25
+    assert sorted(up) == ["eval_ascent/episode_length", "eval_ascent/finished_frac", "eval_ascent/success_rate"]
+    assert float(up["eval_ascent/success_rate"]) == 1.0
+    assert float(asc(None, on, key, ident, jnp.float32(1.0))["eval_ascent/success_rate"]) == 0.0  # 0.2
+    with pytest.raises(ValueError, match="critic"):
+        asc(None, on, key, ident)
+    with pytest.raises(ValueError, match="critic"):
+        plain(None, on, key, ident, jnp.float32(1.0))

@@ -359,3 +359,44 @@ def test_act_ascent_changes_the_collected_actions_only(probe, tmp_path):
     for x, y in zip(jax.tree.leaves(online[0].obs), jax.tree.leaves(online[2].obs)):
         np.testing.assert_array_equal(np.asarray(x[0]), np.asarray(y[0]))  # row 0: the first step
     assert np.abs(np.asarray(online[0].action[0]) - np.asarray(online[2].action[0])).max() > 1e-3
+
+
+def test_eval_ascent_adds_its_own_metrics_and_summary(probe, tmp_path):
+    """eval_ascent_steps > 0: every eval row (single and seeds-vmapped) carries eval_ascent/*
+    beside the paper's eval/* (unchanged: the same episodes as without it), the summary its
+    last-3 mean, and the iteration still compiles once; the grid summary reads it."""
+    from ac3_jax.multiseed import stack
+    from experiments import run as xrun
+
+    env, mk, demos = probe
+    cfg = tiny_config(tmp_path, eval_ascent_steps=2, eval_ascent_eta=0.05)
+    summary = train(cfg, mk, demos, log=lambda s: None)
+    rows = [json.loads(l) for l in (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if r["kind"] == "eval"]
+    assert len(evals) >= 3 and all("eval_ascent/success_rate" in r and "eval/success_rate" in r for r in evals)
+    want = np.mean([r["eval_ascent/success_rate"] for r in evals[-3:]])
+    assert summary["ascent_success_last3_mean"] == pytest.approx(want)
+    assert summary["compiles"] == 1
+    assert xrun.ascent_last3(xrun.eval_curve(Path(cfg.run_dir))) == pytest.approx(want)
+
+    tr = Trainer(cfg, mk, demos)
+    ts, const, _ = tr.init(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(3)
+    m = jax.device_get(tr.evaluate(ts, const, key))
+    off = Trainer(dataclasses.replace(cfg, eval_ascent_steps=0), mk, demos)
+    m_off = jax.device_get(off.evaluate(ts, const, key))
+    assert sorted(m_off) == sorted(k for k in m if k.startswith("eval/"))
+    for k, v in m_off.items():
+        np.testing.assert_array_equal(np.asarray(m[k]), np.asarray(v))
+    ts2 = [tr.init(jax.random.PRNGKey(i))[:2] for i in (0, 1)]
+    sts, sconst = stack([t for t, _ in ts2]), stack([c for _, c in ts2])
+    mv = jax.device_get(tr.vmapped_evaluate(sts, sconst, jax.random.split(key, 2)))
+    assert sorted(mv) == sorted(m) and all(np.asarray(v).shape == (2,) for v in mv.values())
+
+
+def test_eval_ascent_bad_config_names_field():
+    for change, field in ((dict(method="bc", eval_ascent_steps=2), "eval_ascent_steps"),
+                          (dict(eval_ascent_steps=-1), "eval_ascent_steps"),
+                          (dict(eval_ascent_eta=0.0), "eval_ascent_eta")):
+        with pytest.raises(ValueError, match=field):
+            validate(dataclasses.replace(TrainConfig(num_envs=2, buffer_size=1000), **change))
