@@ -100,6 +100,12 @@ def table(summary: dict, source: Path) -> str:
     lines += ["", f"Success: per seed the mean eval success rate of the last 3 evaluations "
               f"({'/'.join(map(str, eps)) or '?'} episodes each); ± is the population std over "
               "seeds. Wall-clock includes start-up and compilation."]
+    asc = [e for e in summary["entries"] if e.get("ascent_success_mean") is not None]
+    if asc:  # eval_ascent_steps > 0: a diagnostic beside the paper's actor-only score above
+        lines += ["", "The same checkpoints evaluated with test-time Q ascent (`eval_ascent_steps`, "
+                  "beyond the paper; not the table's score): " + "; ".join(
+                      f"{e['task']} {e['method']} {e['ascent_success_mean']:.3f} ± "
+                      f"{e['ascent_success_std']:.3f}" for e in asc) + "."]
     if any(e.get("unfinished_runs") for e in summary["entries"]):
         lines += ["", "cut: the run was killed by the device call's deadline before it wrote its "
                   "summary; success, steps and wall-clock are those of its evaluations so far."]

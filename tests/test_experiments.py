@@ -337,3 +337,36 @@ def test_parallel_jobs_match_sequential_runs(grid, tmp_path):
     assert "--jobs 2" in res["summary"]["last_invocation"]
     with pytest.raises(ValueError, match="--jobs"):
         xrun.main(par_argv[:-1] + ["0"])
+
+
+def test_ascent_scores_reach_summary_curves_and_table(tmp_path):
+    """Runs with eval_ascent_steps > 0: the grid entry gets the last-3 mean of
+    eval_ascent/success_rate per seed (NumPy reference), the curves its mean and std, the table
+    a note beside (not in) the score column; runs without it get none of these."""
+    g = tmp_path / "asc"
+    asc = {0: [0.1, 0.5, 0.6, 0.9], 1: [0.0, 0.2, 0.4, 0.5]}
+    for seed in (0, 1):
+        _fake_run(g / f"t-ac3-s{seed}", seed, [[(0, 0.0, 1.0), (10, 0.2, 2.0), (20, 0.3, 3.0), (30, 0.4, 4.0)]], 5.0)
+        p = g / f"t-ac3-s{seed}" / "metrics.jsonl"
+        rows = [json.loads(l) for l in p.read_text().splitlines()]
+        for r, a in zip(rows, asc[seed]):
+            r["eval_ascent/success_rate"] = a
+        p.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    s = xrun.summarize(g, write=False)
+    (e,) = s["entries"]
+    per_seed = [np.mean(asc[0][-3:]), np.mean(asc[1][-3:])]
+    assert e["ascent_success_per_seed"] == pytest.approx(per_seed)
+    assert e["ascent_success_mean"] == pytest.approx(np.mean(per_seed))
+    assert e["ascent_success_std"] == pytest.approx(np.std(per_seed))
+    assert e["success_mean"] == pytest.approx(0.3)  # the paper's score is untouched
+    c = xplot.entry_curves(g, e)
+    np.testing.assert_allclose(c["ascent_mean"], np.mean([asc[0], asc[1]], 0))
+    np.testing.assert_allclose(c["ascent_std"], np.std([asc[0], asc[1]], 0))
+    (g / "summary.json").write_text(json.dumps(s))
+    out = xtable.render([g / "summary.json"])
+    assert f"| t | ac3 | {e['success_mean']:.3f} ± {e['success_std']:.3f}" in out
+    assert f"test-time Q ascent" in out and f"t ac3 {np.mean(per_seed):.3f} ± {np.std(per_seed):.3f}" in out
+    plain = tmp_path / "plain"
+    _fake_run(plain / "t-ac3-s0", 0, [[(0, 0.0, 1.0), (10, 0.2, 2.0)]], 5.0)
+    (e0,) = xrun.summarize(plain, write=False)["entries"]
+    assert "ascent_success_mean" not in e0 and "ascent_mean" not in xplot.entry_curves(plain, e0)
