@@ -397,13 +397,21 @@ class Agent:
         chunk, _ = jax.lax.scan(step, chunk, None, length=int(steps))
         return chunk
 
-    def act(self, params, obs: Obs, key: jax.Array, explore: bool, critic=None) -> jax.Array:
+    def act(self, params, obs: Obs, key: jax.Array, explore: bool, critic=None,
+            updates: jax.Array | None = None) -> jax.Array:
         """Chunk [B, C, A] for normalised obs; exploration adds clip(N(0, σ), −c, c) to the chunk.
         With ``critic`` (``critic_view(state)``) and ``cfg.act_ascent_steps`` > 0 the actor's chunk
-        is first moved up the critic (``ascend_chunk``); without it, the actor alone."""
+        is first moved up the critic (``ascend_chunk``); without it, the actor alone. With
+        ``cfg.act_ascent_after`` > 0 the ascent acts only once ``updates`` (the agent's update
+        count, a traced scalar; required then) has reached it."""
         chunk = self.actor_apply(params, obs)
         if critic is not None and self.cfg.act_ascent_steps > 0:
-            chunk = self.ascend_chunk(critic, obs, chunk, self.cfg.act_ascent_steps, self.cfg.act_ascent_eta)
+            up = self.ascend_chunk(critic, obs, chunk, self.cfg.act_ascent_steps, self.cfg.act_ascent_eta)
+            if self.cfg.act_ascent_after > 0:
+                if updates is None:
+                    raise ValueError("agent.act_ascent_after > 0: act needs the update count (updates=)")
+                up = jnp.where(updates >= self.cfg.act_ascent_after, up, chunk)
+            chunk = up
         if explore:
             noise = jnp.clip(
                 self.cfg.explore_noise * jax.random.normal(key, chunk.shape),

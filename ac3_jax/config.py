@@ -94,6 +94,10 @@ class AgentConfig:
     actor alone. 0: off, the paper. Needs method 'ac3' (a critic)."""
     act_ascent_eta: float = 0.03
     """Step per action entry of ``act_ascent_steps``, in the agent's [-1, 1] units."""
+    act_ascent_after: int = 0
+    """Gradient updates before ``act_ascent_steps`` starts acting (before: the actor alone).
+    Early in training the critic's ascent lowers success (CPU reach: until ~4k updates,
+    experiments/results/reach_cpu_evasc_2026-12-18/); 0: from the start."""
     actor_on_all: bool = False
     """Ablation: train the actor on all transitions instead of successful ones only."""
     q_on_all: bool = False
@@ -264,7 +268,7 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(0.0 < a.tau <= 1.0, f"agent.tau={a.tau} must be in (0, 1]")
     for name in ("actor_lr", "critic_lr", "weight_decay", "lambda_bc", "lambda_q", "target_noise",
                  "target_noise_clip", "explore_noise", "explore_noise_clip", "max_grad_norm",
-                 "act_ascent_steps", "act_ascent_eta"):
+                 "act_ascent_steps", "act_ascent_eta", "act_ascent_after"):
         v = getattr(a, name)
         need(v >= 0, f"agent.{name}={v} must be >= 0")
     need(cfg.network.dtype in ("float32", "bfloat16"), f"network.dtype={cfg.network.dtype!r}; allowed: 'float32', 'bfloat16'")

@@ -237,7 +237,7 @@ class Trainer:
             frames = framestack.push(frames, obs["pixels"], es.step == 0)
         # act uses the critic only with agent.act_ascent_steps > 0 (the evaluator passes none)
         chunk = self.agent.act(ts.agent.actor, self.policy_obs(nobs, frames), k_act, explore=True,
-                               critic=self.agent.critic_view(ts.agent))
+                               critic=self.agent.critic_view(ts.agent), updates=ts.agent.updates)
         ens = ensemble.reset(ts.ensemble, es.step == 0)
         ens, action = ensemble.act(ens, chunk, cfg.execution, cfg.ensemble_weight)
         if cfg.reward.shaping != "none":

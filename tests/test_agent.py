@@ -448,3 +448,24 @@ def test_act_ascent_matches_a_per_sample_loop_and_raises_min_q():
     q_pi = np.array([float(q1(i, jnp.asarray(pi[i]))) for i in range(N)])
     q_up = np.array([float(q1(i, jnp.asarray(got[i]))) for i in range(N)])
     assert (q_up > q_pi).all(), (q_pi, q_up)
+
+
+def test_act_ascent_after_gates_on_the_update_count():
+    """agent.act_ascent_after: below it the collected chunk is the actor's alone, from it on the
+    ascended one (the same as with no warm-up); one jitted function serves both sides of the
+    gate (the count is traced), and without the count act refuses."""
+    agent = _agent(act_ascent_steps=2, act_ascent_eta=0.05, act_ascent_after=10)
+    now = _agent(act_ascent_steps=2, act_ascent_eta=0.05)
+    batch = _batch(jax.random.PRNGKey(0))
+    state = agent.init(jax.random.PRNGKey(1), batch.obs)
+    critic, key = agent.critic_view(state), jax.random.PRNGKey(2)
+    pi = np.asarray(agent.actor_apply(state.actor, batch.obs))
+    up = np.asarray(now.act(state.actor, batch.obs, key, False, critic=critic))
+    assert np.abs(up - pi).max() > 0.01
+    f = jax.jit(lambda u: agent.act(state.actor, batch.obs, key, False, critic=critic, updates=u))
+    np.testing.assert_allclose(np.asarray(f(jnp.int32(9))), pi, atol=1e-6)  # jit vs eager rounding
+    np.testing.assert_allclose(np.asarray(f(jnp.int32(10))), up, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(f(jnp.int32(500))), up, atol=1e-6)
+    assert f._cache_size() == 1
+    with pytest.raises(ValueError, match="act_ascent_after"):
+        agent.act(state.actor, batch.obs, key, False, critic=critic)

@@ -167,6 +167,7 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(actor_demo_fraction=1.5, agent=AgentConfig(actor_batch="success")), "actor_demo_fraction"),
         (dict(method="bc", agent=AgentConfig(act_ascent_steps=2)), "agent.act_ascent_steps"),
         (dict(agent=AgentConfig(act_ascent_eta=-0.1)), "agent.act_ascent_eta"),
+        (dict(agent=AgentConfig(act_ascent_after=-1)), "agent.act_ascent_after"),
     ],
 )
 def test_bad_config_names_field(change, field):
