@@ -406,12 +406,16 @@ class Agent:
         count, a traced scalar; required then) has reached it."""
         chunk = self.actor_apply(params, obs)
         if critic is not None and self.cfg.act_ascent_steps > 0:
-            up = self.ascend_chunk(critic, obs, chunk, self.cfg.act_ascent_steps, self.cfg.act_ascent_eta)
+            def up(c):
+                return self.ascend_chunk(critic, obs, c, self.cfg.act_ascent_steps, self.cfg.act_ascent_eta)
+
             if self.cfg.act_ascent_after > 0:
                 if updates is None:
                     raise ValueError("agent.act_ascent_after > 0: act needs the update count (updates=)")
-                up = jnp.where(updates >= self.cfg.act_ascent_after, up, chunk)
-            chunk = up
+                # cond: no critic gradients before the gate (under the seeds' vmap both sides run)
+                chunk = jax.lax.cond(updates >= self.cfg.act_ascent_after, up, lambda c: c, chunk)
+            else:
+                chunk = up(chunk)
         if explore:
             noise = jnp.clip(
                 self.cfg.explore_noise * jax.random.normal(key, chunk.shape),

@@ -18,22 +18,25 @@ from ac3_jax import ensemble, framestack
 
 def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_len: int,
                    frame_stack: int = 0, record: bool = False,
-                   ascent: tuple[int, float] | None = None) -> Callable[..., dict]:
+                   ascent_steps: int = 0) -> Callable[..., dict]:
     """``frame_stack`` > 0: pixel mode, the actor sees that many frames on the channel axis.
     ``record``: also return the env data of every step under "trajectory" ([T, N, ...]; for
     videos) and the first-episode mask under "finished_by" ([T, N]).
-    ``ascent`` = (steps, eta): each chunk is moved up min-Q by ``agent.ascend_chunk`` before it
-    is executed; the evaluator then takes the critic (``agent.critic_view(state)``) as a fifth
-    argument and its metrics are named ``eval_ascent/...`` instead of ``eval/...``."""
+    ``ascent_steps`` > 0: each chunk is moved up min-Q by that many steps of
+    ``agent.ascend_chunk`` before it is executed; the evaluator then takes the critic
+    (``agent.critic_view(state)``) and the step η (traced: one program serves every η) as fifth
+    and sixth arguments, and its metrics are named ``eval_ascent/...`` instead of ``eval/...``."""
     n = benv.num_envs
     horizon = benv.env.max_episode_steps
 
-    prefix = "eval/" if ascent is None else "eval_ascent/"
+    ascent = ascent_steps > 0
+    prefix = "eval_ascent/" if ascent else "eval/"
 
-    def run(actor_params, obs_norm, key, act_norm, critic=None):
+    def run(actor_params, obs_norm, key, act_norm, critic=None, eta=None):
         """``act_norm``: the ``agent.ActionNorm`` that maps the agent's actions to the env's."""
-        if (critic is None) != (ascent is None):
-            raise ValueError("the critic is an argument exactly when the evaluator was made with ascent")
+        if (critic is not None, eta is not None) != (ascent, ascent):
+            raise ValueError("the critic and eta are arguments exactly when the evaluator was "
+                             f"made with ascent_steps > 0 (ascent_steps={ascent_steps})")
         state = benv.reset(key)
         ens = ensemble.init(n, chunk_len, benv.env.action_size)
         finished = jnp.zeros((n,), bool)
@@ -49,8 +52,8 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
                 frames = framestack.push(frames, state.obs["pixels"], state.step == 0)
                 obs = {**obs, "pixels": framestack.to_channels(frames.frames)}
             chunk = agent.act(actor_params, obs, key, explore=False)
-            if ascent is not None:
-                chunk = agent.ascend_chunk(critic, obs, chunk, ascent[0], ascent[1])
+            if ascent:
+                chunk = agent.ascend_chunk(critic, obs, chunk, ascent_steps, eta)
             ens = ensemble.reset(ens, state.step == 0)
             ens, action = ensemble.act(ens, chunk, execution, ensemble_weight)
             out = (state.data, finished) if record else None  # the state this step acts from

@@ -144,13 +144,14 @@ class Trainer:
         self.evaluator = make_evaluator(eval_env, *eval_args)
         # eval_ascent_steps > 0: the same episodes (same key) again with critic ascent per chunk
         self.ascent_evaluator = (
-            make_evaluator(eval_env, *eval_args, ascent=(cfg.eval_ascent_steps, cfg.eval_ascent_eta))
+            make_evaluator(eval_env, *eval_args, ascent_steps=cfg.eval_ascent_steps)
             if cfg.eval_ascent_steps > 0 else None
         )
         self._iteration = jax.jit(self._iteration_impl, donate_argnums=(0,))
         self.trace_count = 0  # incremented when the iteration is (re)traced (vmapped too)
         self._vmapped = None  # the seeds-vmapped iteration and evaluator (train_seeds), on first use
         self._vmapped_eval = None
+        self._vmapped_ascent_eval = None
         self.vmapped_trace_count = 0
 
     # ---- setup ----------------------------------------------------------------------------------
@@ -378,7 +379,8 @@ class Trainer:
         m = self.evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm)
         if self.ascent_evaluator is not None:
             m = m | self.ascent_evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm,
-                                          self.agent.critic_view(ts.agent))
+                                          self.agent.critic_view(ts.agent),
+                                          jnp.float32(self.cfg.eval_ascent_eta))
         return m
 
     # ---- several seeds on a leading axis (ac3_jax.multiseed) ---------------------------------
@@ -408,12 +410,14 @@ class Trainer:
         """``evaluate`` of S stacked seeds, ``keys`` [S, 2]; metrics [S]."""
         if self._vmapped_eval is None:
             self._vmapped_eval = jax.jit(jax.vmap(self.evaluator))
-            if self.ascent_evaluator is not None:
-                self._vmapped_ascent_eval = jax.jit(jax.vmap(self.ascent_evaluator))
+            if self.ascent_evaluator is not None:  # η shared by the seeds
+                self._vmapped_ascent_eval = jax.jit(jax.vmap(self.ascent_evaluator,
+                                                             in_axes=(0, 0, 0, 0, 0, None)))
         m = self._vmapped_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm)
         if self.ascent_evaluator is not None:
             m = m | self._vmapped_ascent_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm,
-                                              jax.vmap(self.agent.critic_view)(ts.agent))
+                                              jax.vmap(self.agent.critic_view)(ts.agent),
+                                              jnp.float32(self.cfg.eval_ascent_eta))
         return m
 
     def record(self, ts: TrainState, const: Constants, key: jax.Array, make_batch_env) -> dict:

@@ -146,15 +146,15 @@ def test_ascent_evaluator_moves_each_chunk_with_the_critic_it_is_given():
     env = GateOnAction(length=1)  # success iff the first env action > 0.25
     agent = ZeroActorWithAscent(4, 2)
     plain = make_evaluator(BatchEnv(env, 4), agent, "open_loop", 0.01, 4)
-    asc = make_evaluator(BatchEnv(env, 4), agent, "open_loop", 0.01, 4, ascent=(2, 0.1))
+    asc = make_evaluator(BatchEnv(env, 4), agent, "open_loop", 0.01, 4, ascent_steps=2)
     key, on, ident = jax.random.PRNGKey(0), ObsNorm(mean={}, std={}), ActionNorm.identity(2)
     m0 = plain(None, on, key, ident)
     assert float(m0["eval/success_rate"]) == 0.0 and not any(k.startswith("eval_ascent/") for k in m0)
-    up = asc(None, on, key, ident, jnp.float32(1.5))  # 0 + 2 · 0.1 · 1.5 = 0.3 > 0.25
+    up = asc(None, on, key, ident, jnp.float32(1.5), jnp.float32(0.1))  # 0 + 2 · 0.1 · 1.5 = 0.3 > 0.25
     assert sorted(up) == ["eval_ascent/episode_length", "eval_ascent/finished_frac", "eval_ascent/success_rate"]
     assert float(up["eval_ascent/success_rate"]) == 1.0
-    assert float(asc(None, on, key, ident, jnp.float32(1.0))["eval_ascent/success_rate"]) == 0.0  # 0.2
+    assert float(asc(None, on, key, ident, jnp.float32(1.0), jnp.float32(0.1))["eval_ascent/success_rate"]) == 0.0  # 0.2
     with pytest.raises(ValueError, match="critic"):
         asc(None, on, key, ident)
     with pytest.raises(ValueError, match="critic"):
-        plain(None, on, key, ident, jnp.float32(1.0))
+        plain(None, on, key, ident, jnp.float32(1.0), jnp.float32(0.1))

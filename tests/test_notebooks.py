@@ -275,24 +275,22 @@ def test_q_ascent_moves_the_chunk_uphill_within_bounds(smoke_run):
     import jax
     import jax.numpy as jnp
 
-    from experiments.diagnostics.q_ascent import QAscentAgent
-
     r = qdiag.restore_latest(smoke_run)
     agent = r.trainer.agent
     obs, _ = qdiag.demo_states(r.const, 16)
     obs = r.const.obs_norm({k: jnp.asarray(v) for k, v in obs.items()})
     critic = agent.critic_view(r.ts.agent)
-    key = jax.random.PRNGKey(0)
     pi = agent.actor_apply(r.ts.agent.actor, obs)
-    act = jax.jit(QAscentAgent(agent, 3).act, static_argnums=3)
-    np.testing.assert_allclose(act((r.ts.agent.actor, critic, jnp.float32(0.0)), obs, key, False), pi,
+    # the ascent q_ascent's evaluator runs (Agent.ascend_chunk, 3 steps, η traced)
+    act = jax.jit(lambda eta: agent.ascend_chunk(critic, obs, agent.actor_apply(r.ts.agent.actor, obs), 3, eta))
+    np.testing.assert_allclose(act(jnp.float32(0.0)), pi,
                                rtol=0, atol=1e-6)  # jit vs eager rounding only
 
     def min_q(a):
         return np.asarray(agent.critic_apply(critic, obs, a).min(0))
 
     eta, steps = 1e-3, 3
-    a = act((r.ts.agent.actor, critic, jnp.float32(eta)), obs, key, False)
+    a = act(jnp.float32(eta))
     assert act._cache_size() == 1  # η is traced: one program for every η
     assert a.shape == pi.shape and a.dtype == pi.dtype
     assert np.all(np.abs(np.asarray(a)) <= 1.0)

@@ -30,20 +30,6 @@ from ac3_jax.evaluate import make_evaluator
 from experiments.notebooks import qdiag
 
 
-class QAscentAgent:
-    """Duck-types ``Agent.act`` for the evaluator: ``params`` = (actor params, critic view, η),
-    η a traced scalar, so one compiled evaluator serves every η (η = 0 returns π(s) exactly:
-    the chunk is tanh-bounded, so the clip leaves it as it is)."""
-
-    def __init__(self, agent, steps: int):
-        self.agent, self.steps = agent, int(steps)
-
-    def act(self, params, obs, key, explore: bool):
-        actor, critic, eta = params
-        chunk = self.agent.actor_apply(actor, obs)
-        return self.agent.ascend_chunk(critic, obs, chunk, self.steps, eta)
-
-
 def ascent(run_dir: Path, etas: list[float], steps: int, episodes: int, seed: int) -> dict:
     r = qdiag.restore_latest(run_dir)
     cfg = r.cfg
@@ -53,16 +39,20 @@ def ascent(run_dir: Path, etas: list[float], steps: int, episodes: int, seed: in
         raise ValueError(f"run {run_dir}: obs is {cfg.obs!r}; this diagnostic handles obs 'state' only")
     from envs.core import BatchEnv
 
+    if steps < 1:
+        raise ValueError(f"steps={steps} must be >= 1 (eta = 0 gives the actor alone)")
     benv = BatchEnv(r.trainer.benv.env, episodes)
     actor, critic = r.ts.agent.actor, r.trainer.agent.critic_view(r.ts.agent)
     key = jax.random.PRNGKey(seed)  # the same resets for every η
-    ev = make_evaluator(benv, QAscentAgent(r.trainer.agent, steps), cfg.execution,
-                        cfg.ensemble_weight, cfg.agent.chunk_len)
+    # η is traced, so one compiled evaluator serves every η; η = 0 returns π(s) exactly (the
+    # chunk is tanh-bounded, so the clip leaves it as it is)
+    ev = make_evaluator(benv, r.trainer.agent, cfg.execution, cfg.ensemble_weight,
+                        cfg.agent.chunk_len, ascent_steps=steps)
     rows = []
     for eta in etas:
-        m = jax.device_get(ev((actor, critic, jnp.float32(eta)), r.const.obs_norm, key, r.const.act_norm))
-        rows.append({"eta": eta, "success_rate": float(m["eval/success_rate"]),
-                     "episode_length": float(m["eval/episode_length"])})
+        m = jax.device_get(ev(actor, r.const.obs_norm, key, r.const.act_norm, critic, jnp.float32(eta)))
+        rows.append({"eta": eta, "success_rate": float(m["eval_ascent/success_rate"]),
+                     "episode_length": float(m["eval_ascent/episode_length"])})
         print(f"{Path(run_dir).name} @ {r.step}: eta={eta:g} steps={steps}: success "
               f"{rows[-1]['success_rate']:.3f}, length {rows[-1]['episode_length']:.1f}", flush=True)
     return {"run": str(run_dir), "step": r.step, "task": cfg.task, "lambda_q": cfg.agent.lambda_q,
