@@ -95,9 +95,10 @@ class AgentConfig:
     act_ascent_eta: float = 0.03
     """Step per action entry of ``act_ascent_steps``, in the agent's [-1, 1] units."""
     act_ascent_after: int = 0
-    """Gradient updates before ``act_ascent_steps`` starts acting (before: the actor alone).
-    Early in training the critic's ascent lowers success (CPU reach: until ~4k updates,
-    experiments/results/reach_cpu_evasc_2026-12-18/); 0: from the start."""
+    """Gradient updates before ``act_ascent_steps`` starts acting (before: the actor alone);
+    0: from the start. Motivated by seeds 0–2 of CPU reach, where the early critic's ascent
+    lowered success; over six seeds that early harm was not there and the gated collection was
+    within the noise of the paper's (experiments/results/reach_cpu_actasc_late_s345_2026-12-18/)."""
     actor_on_all: bool = False
     """Ablation: train the actor on all transitions instead of successful ones only."""
     q_on_all: bool = False
