@@ -253,6 +253,7 @@ class Agent:
             next_a = losses.smoothed_target_actions(next_a, key, cfg)
         else:
             y = losses.critic_target(self.critic_apply, state.critic_target, next_a, batch, key, cfg)
+        target = losses.distill_target(lambda a: self.critic_apply(state.critic, ab.obs, a), pred, cfg)
 
         def joint(critic_params, pred):
             stacked = self._joint_critics(critic_params, state, merged)
@@ -265,7 +266,7 @@ class Agent:
                 q = jax.vmap(self.critic_apply)(stacked, obs_k, acts)  # [copies, 2 twins, N]
             y_ = losses.target_from_next_q(sg(q[2]).min(0), batch, cfg) if merged else y
             l_c, m_c = losses.td_loss(q[0], y_, batch.valid)
-            l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q)
+            l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q, target)
             return l_c + l_a, {**m_c, **m_a}
 
         (_, metrics), (g_c, g_pred) = jax.value_and_grad(joint, argnums=(0, 1), has_aux=True)(
@@ -307,6 +308,7 @@ class Agent:
         else:
             y = losses.critic_target(lambda p, _obs, a: self.critic_feat_apply(p, f_next, a),
                                      state.critic_target, next_a, batch, key, cfg)
+        target = losses.distill_target(lambda a: self.critic_feat_apply(state.critic, f_ab, a), pred, cfg)
 
         def joint(critic_params, pred, f_c):
             feats, acts = ([f_c, f_ab, f_next], [batch.actions, pred, next_a]) if merged else \
@@ -315,7 +317,7 @@ class Agent:
                 self._joint_critics(critic_params, state, merged), jnp.stack(feats), jnp.stack(acts))
             y_ = losses.target_from_next_q(sg(q[2]).min(0), batch, cfg) if merged else y
             l_c, m_c = losses.td_loss(q[0], y_, batch.valid)
-            l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q)
+            l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q, target)
             return l_c + l_a, {**m_c, **m_a}
 
         (_, metrics), (g_c, g_pred, g_f) = jax.value_and_grad(
@@ -386,16 +388,7 @@ class Agent:
         """``chunk`` [B, C, A] after ``steps`` steps of normalised ascent on min_i Q_i(obs, ·):
         A <- clip(A + eta · g / rms(g), −1, 1), g = ∂ min_i Q_i / ∂A per sample, rms over the
         chunk's C·A entries. ``critic_params``: ``critic_view(state)``; ``eta`` may be traced."""
-        def min_q(a):  # samples are independent: the grad of the sum is each sample's grad
-            return self.critic_apply(critic_params, obs, a).min(0).sum()
-
-        def step(a, _):
-            g = jax.grad(min_q)(a)
-            rms = jnp.sqrt(jnp.mean(g**2, axis=(-2, -1), keepdims=True)) + 1e-12
-            return jnp.clip(a + eta * g / rms, -1.0, 1.0), None
-
-        chunk, _ = jax.lax.scan(step, chunk, None, length=int(steps))
-        return chunk
+        return losses.ascend(lambda a: self.critic_apply(critic_params, obs, a), chunk, steps, eta)
 
     def act(self, params, obs: Obs, key: jax.Array, explore: bool, critic=None,
             updates: jax.Array | None = None) -> jax.Array:

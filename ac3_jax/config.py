@@ -99,6 +99,21 @@ class AgentConfig:
     0: from the start. Motivated by seeds 0–2 of CPU reach, where the early critic's ascent
     lowered success; over six seeds that early harm was not there and the gated collection was
     within the noise of the paper's (experiments/results/reach_cpu_actasc_late_s345_2026-12-18/)."""
+    distill_ascent_steps: int = 0
+    """Beyond the paper: K > 0 adds to the actor's loss a distillation of the critic's ascent,
+    λ_A·(1/B_m)Σ m‖π(s) − sg(ascend^K(π(s)))‖² (reduced over the chunk as agent.bc_reduction;
+    m: the Q term's mask), where ascend^K is K steps of the normalised ascent of
+    act_ascent_steps on min_i Q_i(s, ·) from π(s), gradient stopped: a regression target the
+    critic moves by a bounded step. With K = 1 its gradient is −2λ_A·η·g/rms(g) per sample, a Q
+    gradient normalised per sample; K > 1 looks further along the critic. Motivated by test-time
+    ascent lifting CPU reach from 0.700 to 0.865 on six seeds, a gap the paper's λ_Q term does
+    not close (experiments/results/reach_cpu_qascent_s345_2026-12-18/). It sits beside the λ_Q
+    term (set lambda_q=0 for "in place of"). Cost: K critic forward + backward passes on the
+    actor batch per update. 0: off, the paper. Needs method 'ac3'."""
+    distill_ascent_eta: float = 0.03
+    """Step per action entry of ``distill_ascent_steps``, in the agent's [-1, 1] units."""
+    lambda_distill: float = 1.0
+    """λ_A: weight of the ascent-distillation term (used when distill_ascent_steps > 0)."""
     actor_on_all: bool = False
     """Ablation: train the actor on all transitions instead of successful ones only."""
     q_on_all: bool = False
@@ -269,7 +284,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(0.0 < a.tau <= 1.0, f"agent.tau={a.tau} must be in (0, 1]")
     for name in ("actor_lr", "critic_lr", "weight_decay", "lambda_bc", "lambda_q", "target_noise",
                  "target_noise_clip", "explore_noise", "explore_noise_clip", "max_grad_norm",
-                 "act_ascent_steps", "act_ascent_eta", "act_ascent_after"):
+                 "act_ascent_steps", "act_ascent_eta", "act_ascent_after",
+                 "distill_ascent_steps", "distill_ascent_eta", "lambda_distill"):
         v = getattr(a, name)
         need(v >= 0, f"agent.{name}={v} must be >= 0")
     need(cfg.network.dtype in ("float32", "bfloat16"), f"network.dtype={cfg.network.dtype!r}; allowed: 'float32', 'bfloat16'")
@@ -297,6 +313,10 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          "agent.q_on_all=True needs agent.actor_batch='shared' (a success-only actor batch has no other transitions)")
     need(a.act_ascent_steps == 0 or cfg.method == "ac3",
          f"agent.act_ascent_steps={a.act_ascent_steps} needs method='ac3' (method={cfg.method!r} has no critic)")
+    need(a.distill_ascent_steps == 0 or cfg.method == "ac3",
+         f"agent.distill_ascent_steps={a.distill_ascent_steps} needs method='ac3' (method={cfg.method!r} has no critic)")
+    need(a.distill_ascent_steps == 0 or a.distill_ascent_eta > 0,
+         f"agent.distill_ascent_eta={a.distill_ascent_eta} must be > 0 when agent.distill_ascent_steps > 0")
     need(cfg.eval_ascent_steps >= 0, f"eval_ascent_steps={cfg.eval_ascent_steps} must be >= 0 (0: off)")
     need(cfg.eval_ascent_eta > 0, f"eval_ascent_eta={cfg.eval_ascent_eta} must be > 0")
     need(cfg.eval_ascent_steps == 0 or cfg.method == "ac3",

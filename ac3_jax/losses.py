@@ -89,18 +89,58 @@ def _has_q_term(lam_q) -> bool:
     return not isinstance(lam_q, (int, float)) or lam_q > 0
 
 
+def ascend(q_fn: Callable, chunk: jax.Array, steps: int, eta: float | jax.Array) -> jax.Array:
+    """``chunk`` [N, C, A] after ``steps`` steps of normalised ascent on min_i Q_i:
+    A <- clip(A + eta · g / rms(g), −1, 1), g = ∂ min_i q_fn(A)_i / ∂A per sample, rms over the
+    chunk's C·A entries. ``q_fn``: chunks [N, C, A] → twin Q [2, N] (the states fixed inside);
+    ``eta`` may be traced. The result carries no gradient to ``q_fn``'s parameters or ``chunk``."""
+    def min_q(a):  # samples are independent: the grad of the sum is each sample's grad
+        return q_fn(a).min(0).sum()
+
+    def step(a, _):
+        g = jax.grad(min_q)(a)
+        rms = jnp.sqrt(jnp.mean(g**2, axis=(-2, -1), keepdims=True)) + 1e-12
+        return jnp.clip(a + eta * g / rms, -1.0, 1.0), None
+
+    out, _ = jax.lax.scan(step, jax.lax.stop_gradient(chunk), None, length=int(steps))
+    return jax.lax.stop_gradient(out)
+
+
+def distill_target(q_fn: Callable, pred: jax.Array, cfg: AgentConfig) -> jax.Array | None:
+    """The ascent-distillation target sg(ascend^K(π(s))) [N, C, A] for the actor's chunks
+    ``pred`` (K = cfg.distill_ascent_steps; None when K = 0). ``q_fn`` as in ``ascend``."""
+    if cfg.distill_ascent_steps <= 0:
+        return None
+    return ascend(q_fn, pred, cfg.distill_ascent_steps, cfg.distill_ascent_eta)
+
+
+def _chunk_sq(x: jax.Array, cfg: AgentConfig) -> jax.Array:
+    """Per-sample squared norm over the chunk [N, C, A] → [N], reduced as cfg.bc_reduction."""
+    return (x**2).sum((1, 2)) if cfg.bc_reduction == "sum" else (x**2).mean((1, 2))
+
+
 def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentConfig,
-                    lam_q: float | jax.Array) -> tuple[jax.Array, dict]:
+                    lam_q: float | jax.Array, target: jax.Array | None = None
+                    ) -> tuple[jax.Array, dict]:
     """λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·q_pi, for chunks ``pred`` [N, C, A]
     and q_pi = min_i Q_φi(s, π(s)) [N] (None: no Q term). ``lam_q``: a number, or a traced
     scalar (runs of one vmapped program that differ in agent.lambda_q). ``cfg.q_on_all``: the Q
-    term's mean runs over every valid sample instead (m → valid)."""
-    sq = (pred - batch.actions) ** 2
-    bc = sq.sum((1, 2)) if cfg.bc_reduction == "sum" else sq.mean((1, 2))
+    term's mean runs over every valid sample instead (m → valid). ``target`` (the ascent
+    distillation's sg(ascend^K(π(s))), ``distill_target``): adds λ_A·(1/B_m)Σ m‖π(s) − target‖²
+    over the Q term's mask."""
+    bc = _chunk_sq(pred - batch.actions, cfg)
     mask = actor_mask(batch, cfg)
     bc_loss, count = _masked_mean(bc, mask)
     loss = cfg.lambda_bc * bc_loss
     metrics = {"actor/bc_loss": bc_loss, "actor/b_succ": count}
+    if target is not None:
+        q_mask = batch.valid if cfg.q_on_all else mask
+        d_loss, _ = _masked_mean(_chunk_sq(pred - jax.lax.stop_gradient(target), cfg), q_mask)
+        loss = loss + cfg.lambda_distill * d_loss
+        metrics["actor/distill_loss"] = d_loss
+        # how far the ascent moved the chunk: rms over its entries, mean over the mask
+        shift = jnp.sqrt(jnp.mean(jax.lax.stop_gradient(target - pred) ** 2, axis=(1, 2)))
+        metrics["actor/distill_shift"] = _masked_mean(shift, q_mask)[0]
     if q_pi is not None and _has_q_term(lam_q):
         q_loss, q_count = _masked_mean(-q_pi, batch.valid if cfg.q_on_all else mask)
         loss = loss + lam_q * q_loss
@@ -113,7 +153,8 @@ def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentCo
 
 def make_actor_loss(actor_apply: ActorApply, critic_apply: CriticApply | None, cfg: AgentConfig,
                     lambda_q: float | None = None):
-    """L(θ) = λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·min_i Q_φi(s, π(s)).
+    """L(θ) = λ_BC·(1/B_succ)Σ m‖π(s) − A^exp‖² − λ_Q·(1/B_succ)Σ m·min_i Q_φi(s, π(s))
+    (+ the ascent distillation of ``actor_objective`` when cfg.distill_ascent_steps > 0).
 
     With B_succ = 0 the loss and its gradient are exactly zero (the sums are divided by
     max(B_succ, 1)). ``critic_apply=None`` (chunk-wise BC) drops the Q term. The returned
@@ -124,10 +165,12 @@ def make_actor_loss(actor_apply: ActorApply, critic_apply: CriticApply | None, c
     def loss_fn(actor_params, critic_params, batch, lam_q=None):
         lam = static_lam if lam_q is None or critic_apply is None else lam_q
         pred = actor_apply(actor_params, batch.obs)  # [N, C, A]
-        q_pi = None
+        q_pi = target = None
         if critic_apply is not None and _has_q_term(lam):
             q_pi = critic_apply(critic_params, batch.obs, pred).min(axis=0)
-        return actor_objective(pred, q_pi, batch, cfg, lam)
+        if critic_apply is not None:
+            target = distill_target(lambda a: critic_apply(critic_params, batch.obs, a), pred, cfg)
+        return actor_objective(pred, q_pi, batch, cfg, lam, target)
 
     return loss_fn
 
