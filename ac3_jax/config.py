@@ -109,7 +109,9 @@ class AgentConfig:
     ascent lifting CPU reach from 0.700 to 0.865 on six seeds, a gap the paper's λ_Q term does
     not close (experiments/results/reach_cpu_qascent_s345_2026-12-18/). It sits beside the λ_Q
     term (set lambda_q=0 for "in place of"). Cost: K critic forward + backward passes on the
-    actor batch per update. 0: off, the paper. Needs method 'ac3'."""
+    actor batch per update. On six CPU reach seeds (K = 5, λ_A = 1) it scored 0.734 against the
+    paper loss's 0.700, within the noise, and left actors that test-time ascent lowers
+    (experiments/results/reach_cpu_distill_2026-12-18/). 0: off, the paper. Needs method 'ac3'."""
     distill_ascent_eta: float = 0.03
     """Step per action entry of ``distill_ascent_steps``, in the agent's [-1, 1] units."""
     lambda_distill: float = 1.0
