@@ -133,8 +133,8 @@ def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentCo
     bc_loss, count = _masked_mean(bc, mask)
     loss = cfg.lambda_bc * bc_loss
     metrics = {"actor/bc_loss": bc_loss, "actor/b_succ": count}
+    q_mask = batch.valid if cfg.q_on_all else mask  # the Q term's (and the distillation's) mask
     if target is not None:
-        q_mask = batch.valid if cfg.q_on_all else mask
         d_loss, _ = _masked_mean(_chunk_sq(pred - jax.lax.stop_gradient(target), cfg), q_mask)
         loss = loss + cfg.lambda_distill * d_loss
         metrics["actor/distill_loss"] = d_loss
@@ -142,7 +142,7 @@ def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentCo
         shift = jnp.sqrt(jnp.mean(jax.lax.stop_gradient(target - pred) ** 2, axis=(1, 2)))
         metrics["actor/distill_shift"] = _masked_mean(shift, q_mask)[0]
     if q_pi is not None and _has_q_term(lam_q):
-        q_loss, q_count = _masked_mean(-q_pi, batch.valid if cfg.q_on_all else mask)
+        q_loss, q_count = _masked_mean(-q_pi, q_mask)
         loss = loss + lam_q * q_loss
         if cfg.q_on_all:
             metrics["actor/q_count"] = q_count
