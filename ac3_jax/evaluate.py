@@ -2,8 +2,12 @@
 same chunk execution as training (temporal ensemble or open loop), task reward only. The
 ensemble works in the agent's action space; the action norm maps its output to the env's.
 
-Each env runs until its first episode ends; the rollout is one ``lax.scan`` of max_steps + 1
-steps inside one jit. Returns success rate, mean episode length and mean return.
+Each env runs until its first episode ends; the rollout is one ``lax.scan`` of max_steps
+steps inside one jit. Returns the success rate, the fail rate (episodes a fail rule ended), the
+mean episode length, and, for a task that names sub-goals (``Env.progress_names``), under
+``progress/<name>`` the share of episodes that reached each: seen in a state the episode acted
+from (the reset state to the one before its last step), or the episode succeeded. The terminal
+state of a failed episode is not looked at, so a fall counts the sub-goals before it.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
     and sixth arguments, and its metrics are named ``eval_ascent/...`` instead of ``eval/...``."""
     n = benv.num_envs
     horizon = benv.env.max_episode_steps
+    names = tuple(benv.env.progress_names)
+    progress_of = jax.vmap(benv.env.progress)
 
     ascent = ascent_steps > 0
     prefix = "eval_ascent/" if ascent else "eval/"
@@ -41,12 +47,16 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
         ens = ensemble.init(n, chunk_len, benv.env.action_size)
         finished = jnp.zeros((n,), bool)
         success = jnp.zeros((n,), bool)
+        fail = jnp.zeros((n,), bool)
+        reached = jnp.zeros((n, len(names)), bool)
         length = jnp.zeros((n,), jnp.int32)
 
         frames = framestack.init(state.obs["pixels"], frame_stack) if frame_stack else None
 
         def body(carry, _):
-            state, ens, finished, success, length, frames = carry
+            state, ens, finished, success, fail, reached, length, frames = carry
+            if names:  # the state this step acts from, while the first episode runs
+                reached = reached | (progress_of(state) & ~finished[:, None])
             obs = obs_norm(state.obs)
             if frame_stack:
                 frames = framestack.push(frames, state.obs["pixels"], state.step == 0)
@@ -60,19 +70,23 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
             state, ep = benv.step(state, act_norm.to_env(action))
             first = jnp.logical_and(ep.done, ~finished)
             success = jnp.where(first, ep.success, success)
+            # terminated without success: a fail rule (or non-finite physics) ended it
+            fail = jnp.where(first, state.terminated & ~state.success, fail)
             length = jnp.where(first, ep.length, length)
             finished = jnp.logical_or(finished, ep.done)
-            return (state, ens, finished, success, length, frames), out
+            return (state, ens, finished, success, fail, reached, length, frames), out
 
-        (state, ens, finished, success, length, frames), traj = jax.lax.scan(
-            body, (state, ens, finished, success, length, frames), None, length=horizon
+        (state, ens, finished, success, fail, reached, length, frames), traj = jax.lax.scan(
+            body, (state, ens, finished, success, fail, reached, length, frames), None, length=horizon
         )
-        extra = {}
+        reached = reached | success[:, None]
+        extra = {prefix + f"progress/{k}": reached[:, i].mean() for i, k in enumerate(names)}
         if record:
             data, fin = traj  # env data before each step's action (t = 0: the reset state)
-            extra = {"trajectory": data, "finished_by": fin}
+            extra |= {"trajectory": data, "finished_by": fin}
         return extra | {
             prefix + "success_rate": success.mean(),
+            prefix + "fail_rate": fail.mean(),
             prefix + "episode_length": jnp.where(finished, length, horizon).mean(),
             prefix + "finished_frac": finished.mean(),
         }

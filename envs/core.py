@@ -57,6 +57,14 @@ class Env:
     name: str = "env"
     max_episode_steps: int = 100
     control_hz: float = 50.0
+    # Named sub-goals of the task, in the order an episode usually meets them. Read out by the
+    # evaluator (``eval/progress/<name>``: the share of episodes whose states reached each) to
+    # show where failed episodes stop; never part of the reward.
+    progress_names: tuple[str, ...] = ()
+
+    def progress(self, state: State) -> jax.Array:
+        """bool [len(progress_names)]: the sub-goals that ``state`` (one env) shows reached."""
+        return jnp.zeros((len(self.progress_names),), bool)
 
     @property
     def action_size(self) -> int:

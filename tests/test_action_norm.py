@@ -151,9 +151,11 @@ def test_ascent_evaluator_moves_each_chunk_with_the_critic_it_is_given():
     m0 = plain(None, on, key, ident)
     assert float(m0["eval/success_rate"]) == 0.0 and not any(k.startswith("eval_ascent/") for k in m0)
     up = asc(None, on, key, ident, jnp.float32(1.5), jnp.float32(0.1))  # 0 + 2 · 0.1 · 1.5 = 0.3 > 0.25
-    assert sorted(up) == ["eval_ascent/episode_length", "eval_ascent/finished_frac", "eval_ascent/success_rate"]
-    assert float(up["eval_ascent/success_rate"]) == 1.0
-    assert float(asc(None, on, key, ident, jnp.float32(1.0), jnp.float32(0.1))["eval_ascent/success_rate"]) == 0.0  # 0.2
+    assert sorted(up) == ["eval_ascent/episode_length", "eval_ascent/fail_rate", "eval_ascent/finished_frac",
+                          "eval_ascent/success_rate"]
+    assert float(up["eval_ascent/success_rate"]) == 1.0 and float(up["eval_ascent/fail_rate"]) == 0.0
+    down = asc(None, on, key, ident, jnp.float32(1.0), jnp.float32(0.1))  # 0.2: the env's fail rule ends it
+    assert float(down["eval_ascent/success_rate"]) == 0.0 and float(down["eval_ascent/fail_rate"]) == 1.0
     with pytest.raises(ValueError, match="critic"):
         asc(None, on, key, ident)
     with pytest.raises(ValueError, match="critic"):

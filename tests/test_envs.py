@@ -255,14 +255,14 @@ def test_fk_matches_mujoco_and_ik_converges(pan):
 # ------------------------------------------------------------------------------------------------
 # grasp: lift and carry the saucepan by its handle, in MJX
 # ------------------------------------------------------------------------------------------------
-def test_saucepan_lift_and_carry(pan):
+def _scripted_carry(env, reset, step):
     """Base-only scripted grasp (arms at zero pose): approach the handle with the left hand,
-    close on a ramp, lift 6 cm, pull 0.4 m out of the cabinet, raise 0.25 m. The pan must stay
-    held, level within 15 deg, and follow the hand."""
-    env, reset, step = pan
+    close on a ramp, lift 6 cm, pull 0.4 m out of the cabinet, raise 0.25 m. Yields
+    (control step, state) from the reset state on."""
     s = reset(jax.random.key(0))
+    yield -1, s
     pv = np.asarray(s.obs["privileged"])
-    handle, pan0 = pv[15:18], pv[0:3]
+    handle = pv[15:18]
     tcp0 = robot.FOREARM + robot.TCP_X
     g = np.array([handle[0] - tcp0, handle[1] - robot.SHOULDER_Y, handle[2] - (robot.SHOULDER_Z - robot.UPPER_ARM)])
     way = [  # (step, base x, y, z, grip)
@@ -278,12 +278,23 @@ def test_saucepan_lift_and_carry(pan):
     ]
     ts = np.array([w[0] for w in way], float)
     vals = np.array([w[1:] for w in way])
-    held_after_close = []
     for t in range(int(ts[-1])):
         p = np.array([np.interp(t + 1, ts, vals[:, k]) for k in range(4)])
         base_now = np.asarray(s.data.ctrl[env.idx.base_act])
         delta = jnp.asarray([p[0] - base_now[0], p[1] - base_now[1], p[2] - base_now[2], 0.0])
         s = step(s, env.layout.encode(delta, jnp.zeros((2, 5)), jnp.array([p[3], 0.0])))
+        yield t, s
+
+
+def test_saucepan_lift_and_carry(pan):
+    """The scripted carry (``_scripted_carry``) must keep the pan held, level within 15 deg, and
+    make it follow the hand."""
+    env, reset, step = pan
+    held_after_close = []
+    for t, s in _scripted_carry(env, reset, step):
+        if t < 0:
+            pan0 = np.asarray(s.obs["privileged"])[0:3]
+            continue
         assert not bool(s.info["fail"]) and not bool(s.info["physics_nan"])
         if t >= 60:
             held_after_close.append(bool(s.obs["privileged"][28]))
@@ -294,3 +305,49 @@ def test_saucepan_lift_and_carry(pan):
     up = np.cross(pv[3:6], pv[6:9])
     tilt = np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0)))
     assert tilt < 15.0, f"pan tilted {tilt:.1f} deg"
+
+
+# ------------------------------------------------------------------------------------------------
+# sub-goal flags (Env.progress, read out by the evaluator as eval/progress/<name>)
+# ------------------------------------------------------------------------------------------------
+def test_saucepan_progress_matches_the_numpy_definitions(pan):
+    """SaucepanToHob.progress on the env state against experiments/diagnostics/progress.py's
+    phase_masks on the privileged observation: every state of the scripted carry, the pan on
+    the hob, and the pan held above the hob and above the counter off the hob. Each flag must be
+    seen both set and unset, so a wrong threshold or index shows."""
+    from experiments.diagnostics.progress import phase_masks
+
+    env, reset, step = pan
+    flags = jax.jit(env.progress)
+    states = [s for _, s in _scripted_carry(env, reset, step)]
+    s0 = states[0]
+    hob = pan_mod.HOB_CENTER
+    states.append(step(_pan_at(env, s0, [hob[0], hob[1], pan_mod.HOB_TOP + 0.0005]), neutral(env)))
+    states.append(step(_pan_at(env, s0, [hob[0], hob[1], 0.95]), neutral(env)))
+    states.append(step(_pan_at(env, s0, [0.85, 0.35, 0.95]), neutral(env)))
+    got = np.stack([np.asarray(flags(s)) for s in states])  # [T, P]
+    assert got.dtype == np.bool_ and got.shape == (len(states), len(env.progress_names))
+    ref = phase_masks(np.stack([np.asarray(s.obs["privileged"]) for s in states]), z0=pan_mod.PAN_START_Z)
+    assert tuple(ref) == env.progress_names
+    for i, name in enumerate(env.progress_names):
+        np.testing.assert_array_equal(got[:, i], ref[name], err_msg=name)
+        assert got[:, i].any() and not got[:, i].all(), f"{name}: the states must show it both ways"
+
+
+def test_reach_progress_flags(reach):
+    env, reset, step = reach
+    s = reset(jax.random.key(0))
+    d0 = np.linalg.norm(np.asarray(env.wrist_errors(s.data)), axis=-1)
+    assert np.all(d0 > reach_mod.NEAR_DIST)
+    np.testing.assert_array_equal(np.asarray(env.progress(s)), [False, False, False])
+    wrist = np.asarray(s.data.site_xpos[env.idx.wrist_site])
+    for offset, want in [
+        ([[0.05, 0, 0], [0.12, 0, 0]], [True, True, False]),   # left in, right near
+        ([[0.12, 0, 0], [0.0, 0.05, 0]], [True, False, True]),  # right in, left near
+        ([[0.2, 0, 0], [0.0, 0.0, 0.02]], [False, False, True]),  # right in, left far
+        ([[0.0, 0, 0.09], [0.0, 0.0, 0.0]], [True, True, True]),
+    ]:
+        # targets put at wrist + offset, so each wrist's distance is |offset| (no physics needed)
+        tgt = jnp.asarray(wrist + np.asarray(offset, np.float32))
+        st = s.replace(data=s.data.replace(mocap_pos=s.data.mocap_pos.at[env.mocap_ids].set(tgt)))
+        np.testing.assert_array_equal(np.asarray(env.progress(st)), want, err_msg=str(offset))

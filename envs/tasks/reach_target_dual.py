@@ -24,6 +24,7 @@ from envs.tasks.base import MJXTask
 TARGET_NOMINAL = np.array([[0.5, 0.2, 1.0], [0.5, -0.2, 1.0]])
 TARGET_NOISE = 0.1
 SUCCESS_DIST = 0.1
+NEAR_DIST = 0.15  # eval/progress/near: both wrists this close (a near miss or better)
 
 PRIVILEGED_FIELDS = (
     ("left_target", 3),
@@ -84,3 +85,11 @@ class ReachTargetDual(MJXTask):
 
     def success(self, data) -> jax.Array:
         return jnp.all(jnp.linalg.norm(self.wrist_errors(data), axis=-1) < SUCCESS_DIST)
+
+    # near: both wrists within NEAR_DIST (the near-miss band of experiments/diagnostics/
+    # reach_misses.py); left_in / right_in: that wrist inside the success radius on its own.
+    progress_names = ("near", "left_in", "right_in")
+
+    def progress(self, state) -> jax.Array:
+        dist = jnp.linalg.norm(self.wrist_errors(state.data), axis=-1)  # [2] left, right
+        return jnp.stack([jnp.all(dist < NEAR_DIST), dist[0] < SUCCESS_DIST, dist[1] < SUCCESS_DIST])

@@ -32,6 +32,7 @@ from envs.tasks.base import MJXTask
 
 PAN_NOMINAL = np.array([0.85, 0.1, 0.5])
 PAN_XY_NOISE = 0.05
+PAN_START_Z = PAN_NOMINAL[2] + 0.0005  # the pan's origin height at reset
 PAN_YAW_NOMINAL = np.pi / 2
 PAN_YAW_NOISE = np.deg2rad(20.0)
 PAN_MASS = 0.3
@@ -155,7 +156,7 @@ class SaucepanToHob(MJXTask):
         y = PAN_NOMINAL[1] + jax.random.uniform(ky, (), minval=-PAN_XY_NOISE, maxval=PAN_XY_NOISE)
         yaw = PAN_YAW_NOMINAL + jax.random.uniform(kyaw, (), minval=-PAN_YAW_NOISE, maxval=PAN_YAW_NOISE)
         quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-        pose = jnp.concatenate([jnp.stack([x, y, jnp.float32(PAN_NOMINAL[2] + 0.0005)]), quat])
+        pose = jnp.concatenate([jnp.stack([x, y, jnp.float32(PAN_START_Z)]), quat])
         q = data.qpos.at[self.pan_qadr : self.pan_qadr + 7].set(pose)
         return data.replace(qpos=q)
 
@@ -194,6 +195,30 @@ class SaucepanToHob(MJXTask):
 
     def success(self, data) -> jax.Array:
         return jnp.logical_and(self.on_hob(data), ~jnp.any(self.held(data)))
+
+    # The sub-goals of experiments/diagnostics/progress.py (its docstring defines each; tested
+    # against it): a TCP within 3 cm of the handle centre, pads on the pan, held and 3 cm above
+    # the start height, pulled 10 cm clear of the cabinet front, bottom above the counter top,
+    # over the hob (xy within 10 cm, above the counter), touching the hob.
+    progress_names = ("reach", "grasp", "lift", "pulled_out", "raised", "over_hob", "on_hob")
+
+    def progress(self, state) -> jax.Array:
+        d = state.data
+        pan = self.pan_pos(d)
+        handle = d.geom_xpos[self.handle_geom]
+        tcp = d.site_xpos[self.idx.tcp_site]  # [2, 3]
+        held = jnp.any(self.held(d))
+        above = pan[2] > COUNTER_TOP
+        over = jnp.logical_and(jnp.linalg.norm(pan[:2] - jnp.asarray(HOB_CENTER[:2], jnp.float32)) < 0.10, above)
+        return jnp.stack([
+            jnp.min(jnp.linalg.norm(tcp - handle, axis=-1)) < 0.03,
+            held,
+            jnp.logical_and(held, pan[2] > PAN_START_Z + 0.03),
+            pan[0] < CABINET_FRONT - 0.10,
+            above,
+            over,
+            self.on_hob(d),
+        ])
 
     def fail(self, data) -> jax.Array:
         return jnp.logical_or(robot.touching(data, self.mask_floor), self.pan_pos(data)[2] < FALL_Z)

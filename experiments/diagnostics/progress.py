@@ -23,6 +23,28 @@ CABINET_FRONT = 0.59
 PHASES = ("reach", "grasp", "lift", "pulled_out", "raised", "over_hob", "on_hob", "success")
 
 
+def phase_masks(priv: np.ndarray, z0: float | None = None) -> dict[str, np.ndarray]:
+    """priv: f32[T, 30] privileged observations; ``z0``: the pan's start height (default: the
+    first row's). Returns, per phase but ``success``, bool [T]: whether each row shows it. The
+    task's ``SaucepanToHob.progress`` computes the same flags from the env state (tested)."""
+    p = np.asarray(priv, np.float64)
+    pan = p[:, 0:3]
+    dl = np.linalg.norm(p[:, 21:24], axis=1)
+    dr = np.linalg.norm(p[:, 24:27], axis=1)
+    held = (p[:, 28] > 0.5) | (p[:, 29] > 0.5)
+    z0 = pan[0, 2] if z0 is None else z0
+    hob_d = np.linalg.norm(pan[:, :2] - HOB_XY, axis=1)
+    return {
+        "reach": np.minimum(dl, dr) < 0.03,
+        "grasp": held,
+        "lift": held & (pan[:, 2] > z0 + 0.03),
+        "pulled_out": pan[:, 0] < CABINET_FRONT - 0.10,
+        "raised": pan[:, 2] > COUNTER_TOP,
+        "over_hob": (hob_d < 0.10) & (pan[:, 2] > COUNTER_TOP),
+        "on_hob": p[:, 27] > 0.5,
+    }
+
+
 def episode_progress(priv: np.ndarray, length: int, success: bool, fail: bool = False) -> dict:
     """priv: f32[T+1, 30] privileged observations of one episode (reset obs first); only the
     first ``length + 1`` rows are used. Returns per-phase booleans, first step of each, and
@@ -36,15 +58,7 @@ def episode_progress(priv: np.ndarray, length: int, success: bool, fail: bool = 
     dmin = np.minimum(dl, dr)
     z0 = pan[0, 2]
     hob_d = np.linalg.norm(pan[:, :2] - HOB_XY, axis=1)
-    masks = {
-        "reach": dmin < 0.03,
-        "grasp": held,
-        "lift": held & (pan[:, 2] > z0 + 0.03),
-        "pulled_out": pan[:, 0] < CABINET_FRONT - 0.10,
-        "raised": pan[:, 2] > COUNTER_TOP,
-        "over_hob": (hob_d < 0.10) & (pan[:, 2] > COUNTER_TOP),
-        "on_hob": p[:, 27] > 0.5,
-    }
+    masks = phase_masks(p)
     out = {}
     for k, m in masks.items():
         out[k] = bool(m.any())
