@@ -4,7 +4,8 @@
   python experiments/plot.py experiments/results/main
   make plot NAME=main
 
-Writes ``curves_steps.png`` and ``curves_wallclock.png`` into the grid folder: one panel per
+Writes ``curves_steps.png`` and ``curves_wallclock.png`` into the grid folder (and, for runs
+that logged the evaluator's sub-goal read-outs, ``progress.png``: see ``plot_progress``): one panel per
 task, one line per method (ablation variants are methods), mean ± std over seeds (population
 std, shaded) of ``eval/success_rate`` at each evaluation. Evaluations are matched by their
 index: every seed of a config evaluates at the same steps; a seed with fewer evaluations (an
@@ -201,6 +202,53 @@ def plot_grid(grid_dir: Path, extra: tuple = (), x_axis: str = "steps",
     return out
 
 
+def plot_progress(grid_dir: Path, summary: dict | None = None, partial: bool = False) -> list[Path]:
+    """``progress.png``: per task, where the evaluation episodes got to: for each method the
+    share of episodes that reached each of the task's sub-goals (``eval/progress/<name>``, in
+    the task's order), then success, then the fail rate; mean over seeds of each seed's
+    last-3-evaluation mean, ± std. Only entries whose runs logged these read-outs; no figure
+    (an empty list) when none did."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grid_dir = Path(grid_dir)
+    s = summary if summary is not None else load_grid(grid_dir, partial)
+    entries = [e for e in s["entries"] if e.get("progress_mean")]
+    if not entries:
+        return []
+    tasks = list(dict.fromkeys(e["task"] for e in entries))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        items = [e for e in entries if e["task"] == task]
+        goals = [k for k in items[0]["progress_mean"] if k != "fail_rate"]
+        cols = goals + ["success", "fail_rate"]
+        width = 0.8 / len(items)
+        for j, e in enumerate(items):
+            m, sd = e["progress_mean"], e.get("progress_std") or {}
+            ys = [m.get(k) for k in goals] + [e["success_mean"], m.get("fail_rate")]
+            es = [sd.get(k) for k in goals] + [e.get("success_std"), sd.get("fail_rate")]
+            x = np.arange(len(cols)) + (j - (len(items) - 1) / 2) * width
+            ax.bar(x, [np.nan if y is None else y for y in ys], width,
+                   yerr=[0.0 if v is None else v for v in es], capsize=2,
+                   color=plt.cm.tab10(j % 10), label=f"{e['method']} (n={len(e['seeds'])})")
+        ax.set_xticks(np.arange(len(cols)), cols, rotation=30, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("share of eval episodes")
+        ax.set_title(task)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=8, loc="best")
+    devices = sorted({e["device"] for e in entries if e.get("device")})
+    fig.suptitle(f"{s.get('name', grid_dir.name)} — {', '.join(devices)}\nsub-goals reached "
+                 "(last-3-evaluation mean per seed; mean ± std over seeds)", fontsize=9)
+    fig.tight_layout()
+    path = grid_dir / "progress.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [path]
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
     p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__.split("\n\n")[0])
     p.add_argument("grid_dir", nargs="?", help="grid folder (or use --name)")
@@ -223,6 +271,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
         if not Path(g).is_dir():
             p.error(f"--with: {g} is not a folder")
     paths = plot_grid(grid_dir, tuple(args.extra), args.x_axis, args.partial)
+    if not args.extra:
+        paths += plot_progress(grid_dir, partial=args.partial)
     for path in paths:
         print(f"wrote {path}")
     return paths

@@ -697,6 +697,19 @@ def ascent_last3(curve: list[dict]) -> float | None:
     return sum(xs) / len(xs) if xs else None
 
 
+def progress_last3(curve: list[dict]) -> dict[str, float] | None:
+    """Mean over the last three evaluations of ``eval/fail_rate`` and each ``eval/progress/<name>``
+    (the share of episodes that reached a task's sub-goal), keyed ``fail_rate`` and ``<name>``
+    in the evaluator's order; None for runs logged before these read-outs existed."""
+    keys = [k for k in (curve[-1] if curve else {}) if k == "eval/fail_rate" or k.startswith("eval/progress/")]
+    out = {}
+    for k in keys:
+        xs = [e[k] for e in curve[-3:] if e.get(k) is not None]
+        if xs:
+            out[k.removeprefix("eval/").removeprefix("progress/")] = sum(xs) / len(xs)
+    return out or None
+
+
 def partial_record(run_dir: Path) -> dict | None:
     """Per-run numbers of a run that was cut off before its ``summary.json`` (e.g. killed by a
     device call's deadline while saving), from its evaluations so far; None without a marker or
@@ -724,6 +737,7 @@ def partial_record(run_dir: Path) -> dict | None:
         "device": _logged_device(run_dir), "attempts": len(marker.get("attempts", [])) or 1,
         "eval_episodes": cfg.get("eval_episodes"), "marker": marker, "unfinished": True,
         "ascent_success_last3_mean": ascent_last3(curve),
+        "progress_last3": progress_last3(curve),
     }
 
 
@@ -749,6 +763,7 @@ def run_record(run_dir: Path, partial: bool = False) -> dict | None:
         "attempts": len(marker.get("attempts", [])) or 1,
         "eval_episodes": cfg.get("eval_episodes"), "marker": marker,
         "ascent_success_last3_mean": ascent_last3(curve),
+        "progress_last3": progress_last3(curve),
     }
 
 
@@ -864,6 +879,11 @@ def summarize(grid_dir: Path, command: str | None = None, out_root: Path | None 
         if any(a is not None for a in asc):  # eval_ascent_steps > 0: the diagnostic's score
             e["ascent_success_mean"], e["ascent_success_std"] = _stats(asc)
             e["ascent_success_per_seed"] = asc
+        prog = [r.get("progress_last3") for r in recs]
+        if all(prog):  # every seed has the read-outs: mean over seeds of each last-3 mean
+            st = {k: _stats([p.get(k) for p in prog]) for k in prog[0]}
+            e["progress_mean"] = {k: v[0] for k, v in st.items()}
+            e["progress_std"] = {k: v[1] for k, v in st.items()}
         e["device"] = uniq[0] if len(uniq) == 1 else ("mixed: " + ", ".join(uniq) if uniq else None)
         e["devices_per_seed"] = devices
         e["eval_episodes"] = recs[0]["eval_episodes"]

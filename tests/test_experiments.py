@@ -90,7 +90,10 @@ def test_rerun_skips_finished_runs(grid):
 def test_plots_written(grid):
     grid_dir, _, _ = grid
     paths = xplot.main([str(grid_dir)])
-    assert [p.name for p in paths] == ["curves_steps.png", "curves_wallclock.png"]
+    # progress.png: the probe has no sub-goals, so its bars are success and the fail rate
+    assert [p.name for p in paths] == ["curves_steps.png", "curves_wallclock.png", "progress.png"]
+    entries = json.loads((grid_dir / "summary.json").read_text())["entries"]
+    assert all(list(e["progress_mean"]) == ["fail_rate"] for e in entries)
     for p in paths:
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
@@ -370,3 +373,36 @@ def test_ascent_scores_reach_summary_curves_and_table(tmp_path):
     _fake_run(plain / "t-ac3-s0", 0, [[(0, 0.0, 1.0), (10, 0.2, 2.0)]], 5.0)
     (e0,) = xrun.summarize(plain, write=False)["entries"]
     assert "ascent_success_mean" not in e0 and "ascent_mean" not in xplot.entry_curves(plain, e0)
+
+
+def test_progress_read_outs_reach_the_summary(tmp_path):
+    """Runs whose evaluations log eval/fail_rate and eval/progress/<name>: each seed gets the
+    last-3 mean of each (NumPy reference), the entry their mean over seeds, keyed by name in
+    the logged order; runs logged without them (older code) get no progress entry."""
+    g = tmp_path / "prog"
+    vals = {0: {"eval/fail_rate": [0.5, 0.4, 0.2, 0.1], "eval/progress/grasp": [0.2, 0.6, 0.8, 1.0],
+                "eval/progress/lift": [0.0, 0.2, 0.4, 0.9]},
+            1: {"eval/fail_rate": [0.0, 0.0, 0.1, 0.3], "eval/progress/grasp": [0.1, 0.1, 0.5, 0.7],
+                "eval/progress/lift": [0.0, 0.0, 0.1, 0.2]}}
+    for seed in (0, 1):
+        _fake_run(g / f"t-ac3-s{seed}", seed, [[(0, 0.0, 1.0), (10, 0.2, 2.0), (20, 0.3, 3.0), (30, 0.4, 4.0)]], 5.0)
+        p = g / f"t-ac3-s{seed}" / "metrics.jsonl"
+        rows = [json.loads(l) for l in p.read_text().splitlines()]
+        ev = [r for r in rows if r["kind"] == "eval"]
+        assert len(ev) == 4
+        for i, r in enumerate(ev):
+            r.update({k: v[i] for k, v in vals[seed].items()})
+        p.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (e,) = xrun.summarize(g, write=False)["entries"]
+    want = {k.split("/")[-1]: np.mean([np.mean(vals[s][k][-3:]) for s in (0, 1)]) for k in vals[0]}
+    assert list(e["progress_mean"]) == ["fail_rate", "grasp", "lift"]
+    assert e["progress_mean"] == pytest.approx(want)
+    want_std = {k.split("/")[-1]: np.std([np.mean(vals[s][k][-3:]) for s in (0, 1)]) for k in vals[0]}
+    assert e["progress_std"] == pytest.approx(want_std)
+    figs = xplot.plot_progress(g, summary=xrun.summarize(g, write=False))
+    assert [f.name for f in figs] == ["progress.png"] and figs[0].stat().st_size > 0
+    plain = tmp_path / "plain"
+    _fake_run(plain / "t-ac3-s0", 0, [[(0, 0.0, 1.0), (10, 0.2, 2.0)]], 5.0)
+    s0 = xrun.summarize(plain, write=False)
+    assert "progress_mean" not in s0["entries"][0]
+    assert xplot.plot_progress(plain, summary=s0) == []  # nothing to draw, no figure
