@@ -92,3 +92,13 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
         }
 
     return jax.jit(run)
+
+
+def in_order(metrics: dict, progress_names=()) -> dict:
+    """The evaluator's metrics in reading order (a jitted function returns its dict with the keys
+    sorted): per prefix (``eval/``, then ``eval_ascent/``) success, fail rate, length, finished,
+    then the sub-goals in the task's order; any other key after them, as given."""
+    heads = ("success_rate", "fail_rate", "episode_length", "finished_frac",
+             *(f"progress/{k}" for k in progress_names))
+    order = [p + h for p in ("eval/", "eval_ascent/") for h in heads]
+    return {k: metrics[k] for k in order if k in metrics} | {k: v for k, v in metrics.items() if k not in order}

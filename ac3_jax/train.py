@@ -32,7 +32,7 @@ from ac3_jax.agent import (Agent, AgentState, ActionNorm, ObsNorm, action_norm_f
                            obs_norm_from_demos)
 from ac3_jax.checkpoint import Checkpointer
 from ac3_jax.config import TrainConfig, to_dict, validate
-from ac3_jax.evaluate import make_evaluator
+from ac3_jax.evaluate import in_order, make_evaluator
 from ac3_jax.metrics import MetricsWriter, read_jsonl, to_python, truncate_after
 
 
@@ -142,6 +142,7 @@ class Trainer:
         eval_args = (self.agent, cfg.execution, cfg.ensemble_weight, cfg.agent.chunk_len,
                      cfg.frame_stack if self.pixels else 0)
         self.evaluator = make_evaluator(eval_env, *eval_args)
+        self.eval_progress_names = tuple(eval_env.env.progress_names)
         # eval_ascent_steps > 0: the same episodes (same key) again with critic ascent per chunk
         self.ascent_evaluator = (
             make_evaluator(eval_env, *eval_args, ascent_steps=cfg.eval_ascent_steps)
@@ -381,7 +382,7 @@ class Trainer:
             m = m | self.ascent_evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm,
                                           self.agent.critic_view(ts.agent),
                                           jnp.float32(self.cfg.eval_ascent_eta))
-        return m
+        return in_order(m, self.eval_progress_names)
 
     # ---- several seeds on a leading axis (ac3_jax.multiseed) ---------------------------------
     def _vmapped_impl(self, ts: TrainState, const: Constants, hyper: Hyper | None = None):
@@ -418,7 +419,7 @@ class Trainer:
             m = m | self._vmapped_ascent_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm,
                                               jax.vmap(self.agent.critic_view)(ts.agent),
                                               jnp.float32(self.cfg.eval_ascent_eta))
-        return m
+        return in_order(m, self.eval_progress_names)
 
     def record(self, ts: TrainState, const: Constants, key: jax.Array, make_batch_env) -> dict:
         """Evaluation episodes with their per-step env data (for videos); built on first use."""

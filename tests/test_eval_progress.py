@@ -70,3 +70,17 @@ def test_no_progress_keys_for_a_task_without_sub_goals():
     m = ev(None, ObsNorm(mean={}, std={}), jax.random.PRNGKey(0), ActionNorm.identity(2))
     assert not any("progress/" in k for k in m)
     assert float(m["eval/success_rate"]) == 1.0 and float(m["eval/fail_rate"]) == 0.0
+
+
+def test_in_order_puts_the_read_outs_in_reading_order():
+    from ac3_jax.evaluate import in_order
+
+    names = ("t1", "t3", "t5")
+    ev = make_evaluator(BatchEnv(ForkProbe(), 4), ZeroActor(), "open_loop", 0.01, 4)
+    raw = ev(None, ObsNorm(mean={}, std={}), jax.random.PRNGKey(0), ActionNorm.identity(2))
+    assert list(raw) == sorted(raw)  # what jit hands back
+    m = in_order(raw | {"eval_ascent/success_rate": 0.5, "extra": 1.0}, names)
+    assert list(m) == ["eval/success_rate", "eval/fail_rate", "eval/episode_length", "eval/finished_frac",
+                       "eval/progress/t1", "eval/progress/t3", "eval/progress/t5",
+                       "eval_ascent/success_rate", "extra"]
+    assert all(m[k] is v for k, v in raw.items() if k in m)

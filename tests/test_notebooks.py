@@ -299,3 +299,22 @@ def test_q_ascent_moves_the_chunk_uphill_within_bounds(smoke_run):
     # a small normalised step along the gradient raises min-Q for (almost) every sample
     gain = min_q(a) - min_q(pi)
     assert np.mean(gain > 0) >= 0.9, gain
+
+
+def test_reeval_restores_and_reports_every_read_out(smoke_run, tmp_path):
+    """experiments.diagnostics.reeval on the smoke run's checkpoint: the probe's episodes always
+    succeed after exactly ``length`` steps, whatever the actor does, so the read-outs are known."""
+    import json
+
+    from experiments.diagnostics import reeval
+
+    out = tmp_path / "re.json"
+    (x,) = reeval.main([str(smoke_run), "--episodes", "5", "--out", str(out)])
+    r = qdiag.restore_latest(smoke_run)
+    assert x["step"] == r.step and x["method"] == r.cfg.method and x["episodes"] == 5
+    assert x["success_rate"] == 1.0 and x["fail_rate"] == 0.0
+    assert x["episode_length"] == r.trainer.benv.env.length
+    assert list(x)[list(x).index("success_rate"):][:4] == ["success_rate", "fail_rate", "episode_length", "finished_frac"]
+    assert json.loads(out.read_text())[0] == x
+    with pytest.raises(ValueError, match="execution='bogus'; allowed"):
+        reeval.reeval(smoke_run, 5, 0, execution="bogus")

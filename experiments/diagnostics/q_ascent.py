@@ -52,7 +52,10 @@ def ascent(run_dir: Path, etas: list[float], steps: int, episodes: int, seed: in
     for eta in etas:
         m = jax.device_get(ev(actor, r.const.obs_norm, key, r.const.act_norm, critic, jnp.float32(eta)))
         rows.append({"eta": eta, "success_rate": float(m["eval_ascent/success_rate"]),
-                     "episode_length": float(m["eval_ascent/episode_length"])})
+                     "episode_length": float(m["eval_ascent/episode_length"]),
+                     # fail rate and the task's sub-goal shares (ac3_jax/evaluate.py)
+                     **{k.removeprefix("eval_ascent/"): float(v) for k, v in m.items()
+                        if k == "eval_ascent/fail_rate" or k.startswith("eval_ascent/progress/")}})
         print(f"{Path(run_dir).name} @ {r.step}: eta={eta:g} steps={steps}: success "
               f"{rows[-1]['success_rate']:.3f}, length {rows[-1]['episode_length']:.1f}", flush=True)
     return {"run": str(run_dir), "step": r.step, "task": cfg.task, "lambda_q": cfg.agent.lambda_q,
