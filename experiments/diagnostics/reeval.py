@@ -7,8 +7,9 @@ chunk execution unless ``--execution`` says otherwise. Prints one line per run, 
 
   python -m experiments.diagnostics.reeval RUN_DIR [RUN_DIR ...] --episodes 64 --out FILE.json
 
-On the 2-core CPU, saucepan_to_hob at 64 episodes hung inside XLA's CPU runtime (2026-12-18,
-also with the code before these read-outs); 48 ran (experiments/results/pan_cpu_bc_2026-12-18/).
+On the 2-core CPU, saucepan_to_hob at 64 episodes hung inside XLA's CPU runtime (2026-12-18;
+with the code before these read-outs it did not finish in 400 s either); 48 ran
+(experiments/results/pan_cpu_bc_2026-12-18/).
 """
 
 from __future__ import annotations
