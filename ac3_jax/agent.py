@@ -7,6 +7,7 @@ of pytrees; it is closed over by the jitted iteration in ``train.py``. All learn
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import jax
@@ -14,7 +15,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from ac3_jax import losses, networks
+from ac3_jax import losses, networks, streams
 from ac3_jax.config import AgentConfig, NetworkConfig
 
 Obs = dict[str, jax.Array]
@@ -149,6 +150,10 @@ class Agent:
             lambda_q=None if use_critic else 0.0,
         )
         self._init_jit = jax.jit(self.init_params)  # traced on the first init
+        if (agent_cfg.side_streams and jax.default_backend() == "gpu"
+                and "xla_gpu_experimental_stream_annotation" not in os.environ.get("XLA_FLAGS", "")):
+            print(f"agent.side_streams: XLA_FLAGS lacks {streams.XLA_FLAG}, so XLA runs the "
+                  "update on one stream (set it before jax starts)")
 
     # ---- apply functions (obs already normalised) -------------------------------------------
     def actor_apply(self, params, obs: Obs) -> jax.Array:
@@ -252,7 +257,10 @@ class Agent:
         if merged:  # the target twins become copy 2 of the joint pass
             next_a = losses.smoothed_target_actions(next_a, key, cfg)
         else:
-            y = losses.critic_target(self.critic_apply, state.critic_target, next_a, batch, key, cfg)
+            def target_fn(tp, na, b, k):
+                return losses.critic_target(self.critic_apply, tp, na, b, k, cfg)
+
+            y = self._side(target_fn, 1)(state.critic_target, next_a, batch, key)
         target = losses.distill_target(lambda a: self.critic_apply(state.critic, ab.obs, a), pred, cfg)
 
         def joint(critic_params, pred):
@@ -306,8 +314,11 @@ class Agent:
         if merged:  # the target twins become copy 2 of the joint pass
             next_a = losses.smoothed_target_actions(next_a, key, cfg)
         else:
-            y = losses.critic_target(lambda p, _obs, a: self.critic_feat_apply(p, f_next, a),
-                                     state.critic_target, next_a, batch, key, cfg)
+            def target_fn(tp, f, na, b, k):
+                return losses.critic_target(lambda p, _obs, a: self.critic_feat_apply(p, f, a),
+                                            tp, na, b, k, cfg)
+
+            y = self._side(target_fn, 1)(state.critic_target, f_next, next_a, batch, key)
         target = losses.distill_target(lambda a: self.critic_feat_apply(state.critic, f_ab, a), pred, cfg)
 
         def joint(critic_params, pred, f_c):
@@ -337,17 +348,23 @@ class Agent:
             copies.append(jax.tree.map(sg, state.critic_target))
         return jax.tree.map(lambda *p: jnp.stack(p), *copies)
 
+    def _side(self, fn, stream: int):
+        """``fn`` on side GPU stream ``stream`` with ``cfg.side_streams``, else ``fn``."""
+        return streams.on_stream(fn, stream) if self.cfg.side_streams else fn
+
     @staticmethod
     def _step(tx, grads, opt_state, params):
         """One optimiser step: (new params, new optimiser state)."""
         upd, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, upd), opt_state
 
-    def _finish(self, state: AgentState, actor, actor_opt, critic, critic_opt) -> AgentState:
-        """Soft target update (µ = tau) and the new state."""
-        target = state.critic_target
-        if self.use_critic:
-            target = optax.incremental_update(critic, target, self.cfg.tau)
+    def _finish(self, state: AgentState, actor, actor_opt, critic, critic_opt,
+                target=None) -> AgentState:
+        """Soft target update (µ = tau; ``target``: already updated) and the new state."""
+        if target is None:
+            target = state.critic_target
+            if self.use_critic:
+                target = optax.incremental_update(critic, target, self.cfg.tau)
         return state.replace(
             actor=actor, critic=critic, critic_target=target, actor_opt=actor_opt,
             critic_opt=critic_opt, updates=state.updates + 1,
@@ -356,11 +373,17 @@ class Agent:
     def _update_fused(self, state: AgentState, batch, key: jax.Array,
                       actor_batch=None, lambda_q=None) -> tuple[AgentState, dict]:
         g_c, g_a, metrics = self.fused_grads(state, batch, key, actor_batch, lambda_q)
-        critic, critic_opt = self._step(self.critic_tx, g_c, state.critic_opt, state.critic)
+
+        def critic_step(g, opt_state, params, target):  # nothing reads it until the next update
+            params, opt_state = self._step(self.critic_tx, g, opt_state, params)
+            target = optax.incremental_update(params, target, self.cfg.tau)
+            return params, opt_state, target, optax.global_norm(g)
+
+        critic, critic_opt, target, metrics["critic/grad_norm"] = self._side(critic_step, 2)(
+            g_c, state.critic_opt, state.critic, state.critic_target)
         actor, actor_opt = self._step(self.actor_tx, g_a, state.actor_opt, state.actor)
-        metrics["critic/grad_norm"] = optax.global_norm(g_c)
         metrics["actor/grad_norm"] = optax.global_norm(g_a)
-        return self._finish(state, actor, actor_opt, critic, critic_opt), metrics
+        return self._finish(state, actor, actor_opt, critic, critic_opt, target), metrics
 
     def _update_sequential(self, state: AgentState, batch, key: jax.Array,
                            actor_batch=None, lambda_q=None) -> tuple[AgentState, dict]:

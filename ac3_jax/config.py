@@ -147,6 +147,13 @@ class AgentConfig:
     the joint critic forward (stacked with the online twins' two copies) instead of a pass of
     their own before it: one chained GRU forward fewer per update, the same y (gradient stopped)
     and the same gradients. The backward pass then also carries the (zero-cotangent) target copy."""
+    side_streams: bool = False
+    """With ``fused_update``: run the target twins' forward (y) and the critic's optimiser step
+    with the soft target update on side GPU streams (XLA stream annotation, ac3_jax/streams.py),
+    beside the joint critic forward and the actor's backward of the main stream. Same
+    arithmetic; on the CPU, or without ``--xla_gpu_experimental_stream_annotation=true`` in
+    XLA_FLAGS (the trainer and the benchmark add it), the same single-stream program. For the
+    latency-bound batch-256 update (experiments/NOTES.md, "Trainer")."""
     flat_optimizer: bool = False
     """Run each optimiser (and the global-norm clip) on all parameters raveled into one vector
     (``optax.flatten``): the same AdamW arithmetic in a few large kernels instead of a few per
@@ -297,6 +304,10 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          f"network.encoder_sharing={cfg.network.encoder_sharing!r}; allowed: 'separate', 'critic'")
     need(not (cfg.method == "ac3" and cfg.network.encoder_sharing == "critic" and not a.fused_update),
          "network.encoder_sharing='critic' needs agent.fused_update=True (the sequential update has no shared-encoder form)")
+    need(not (a.side_streams and not a.fused_update),
+         "agent.side_streams=True needs agent.fused_update=True (the sequential update's parts all chain)")
+    need(not (a.side_streams and a.target_in_joint_pass),
+         "agent.side_streams=True with agent.target_in_joint_pass=True; allowed: one of them (both move the target twins' forward)")
     need(not (a.target_in_joint_pass and not a.fused_update),
          "agent.target_in_joint_pass=True needs agent.fused_update=True (the sequential update has no joint critic pass)")
     need(cfg.network.gru_impl in ("autodiff", "custom", "pallas"),

@@ -695,6 +695,10 @@ def build_config(argv: list[str] | None = None) -> TrainConfig:
     from ac3_jax.config import load_preset
 
     argv = list(sys.argv[1:] if argv is None else argv)
+    if any("side-streams" in a or "side_streams" in a for a in argv):
+        from ac3_jax import streams
+
+        streams.ensure_xla_flag()  # before jax.default_backend() below starts the backend
     preset = None
     for i, a in enumerate(argv):
         if a == "--preset" and i + 1 < len(argv):

@@ -2,6 +2,7 @@
 critic before its step), and the bf16 compute mode stays close to float32."""
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -469,3 +470,63 @@ def test_act_ascent_after_gates_on_the_update_count():
     assert f._cache_size() == 1
     with pytest.raises(ValueError, match="act_ascent_after"):
         agent.act(state.actor, batch.obs, key, False, critic=critic)
+
+
+@pytest.mark.parametrize("encoder_sharing", ["separate", "critic"])
+def test_side_streams_give_the_same_update(encoder_sharing):
+    """agent.side_streams: the target twins' forward and the critic's optimiser step + soft
+    update marked for side GPU streams give the single-stream update (the same arithmetic, so
+    equal up to float reassociation), also vmapped over seeds, and the CUDA lowering carries
+    the two stream annotations (the default's has none)."""
+    base = _agent(encoder_sharing=encoder_sharing)
+    side = _agent(encoder_sharing=encoder_sharing, side_streams=True)
+    batch = _batch(jax.random.PRNGKey(21))
+    state = base.init(jax.random.PRNGKey(1), batch.obs)
+    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.8 + 0.01, state.critic))
+    key = jax.random.PRNGKey(5)
+    ref, m_ref = jax.jit(base.update)(state, batch, key)
+    got, m_got = jax.jit(side.update)(state, batch, key)
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    assert set(m_got) == set(m_ref)
+    for k in m_ref:
+        np.testing.assert_allclose(m_got[k], m_ref[k], rtol=1e-5, atol=1e-7)
+    # the side stream's outputs are used: the critic and its target moved
+    for before, after in ((state.critic, got.critic), (state.critic_target, got.critic_target)):
+        assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
+    # vmapped over two seeds' states (ac3_jax.multiseed stacks them so)
+    states = jax.tree.map(lambda a: jnp.stack([a, a]), state)
+    keys = jnp.stack([key, jax.random.PRNGKey(6)])
+    vg, _ = jax.jit(jax.vmap(side.update, in_axes=(0, None, 0)))(states, batch, keys)
+    vr, _ = jax.jit(jax.vmap(base.update, in_axes=(0, None, 0)))(states, batch, keys)
+    for x, y in zip(jax.tree.leaves(vg), jax.tree.leaves(vr)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+
+    def annotations(agent):
+        text = jax.jit(agent.update).trace(state, batch, key).lower(lowering_platforms=("cuda",)).as_text()
+        return {s for s in ("1", "2") if f'_xla_stream_annotation = "{s}"' in text}
+    assert annotations(side) == {"1", "2"} and annotations(base) == set()
+
+
+def test_side_streams_need_the_fused_update_and_no_merged_target():
+    from ac3_jax.config import TrainConfig, validate
+    with pytest.raises(ValueError, match="agent.side_streams.*fused_update"):
+        validate(TrainConfig(agent=AgentConfig(fused_update=False, side_streams=True)))
+    with pytest.raises(ValueError, match="agent.side_streams.*target_in_joint_pass"):
+        validate(TrainConfig(agent=AgentConfig(side_streams=True, target_in_joint_pass=True)))
+    validate(TrainConfig(agent=AgentConfig(side_streams=True)))
+
+
+def test_ensure_xla_flag_adds_the_stream_flag_once(monkeypatch):
+    from ac3_jax import streams
+    from jax._src import xla_bridge
+    monkeypatch.setenv("XLA_FLAGS", "--xla_foo=1")
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+    assert streams.ensure_xla_flag()
+    assert os.environ["XLA_FLAGS"] == f"--xla_foo=1 {streams.XLA_FLAG}"
+    assert streams.ensure_xla_flag() and os.environ["XLA_FLAGS"].count("stream_annotation") == 1
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
+    assert not streams.ensure_xla_flag() and os.environ["XLA_FLAGS"] == ""
+    with pytest.raises(ValueError, match="stream=0"):
+        streams.on_stream(lambda x: x, 0)

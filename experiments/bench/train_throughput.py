@@ -90,6 +90,7 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
 
 
 VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_joint_pass": ("true", "false"),
+                   "agent.side_streams": ("true", "false"),
                    "network.gru_impl": ("autodiff", "custom", "pallas"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic"),
                    # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)
@@ -160,12 +161,16 @@ def main():
     # C = 4: the unrolled 16-step GRUs were most of the CPU tests' compile time
     small = (dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16, chunk_len=4, nstep=2))
              if args.small else {})
+    variants = [parse_variant(v) for v in args.variants]
+    if any(extra["agent"].get("side_streams") for _, _, extra in variants):
+        from ac3_jax import streams
+
+        streams.ensure_xla_flag()  # before the first jax.devices() starts the backend
     results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
                "jax": jax.__version__, "date": datetime.now(timezone.utc).isoformat(),
                "command": " ".join(sys.argv), "xla_flags": os.environ.get("XLA_FLAGS", ""),
                "task": args.task, "preset": args.preset,
                "update_only": [], "iteration": None}
-    variants = [parse_variant(v) for v in args.variants]
     preset_cfg = load_preset(args.preset)
     from ac3_jax import gru_pallas
 

@@ -1,0 +1,53 @@
+"""Side GPU streams for independent parts of the fused update (``agent.side_streams``).
+
+The batch-256 update is latency-bound: ~457 small kernels run one after the other on one
+stream while most SMs idle (experiments/NOTES.md, "Trainer"). Two parts of the fused update do
+not feed the chain that follows them:
+  * the target twins' forward at (s', π(s') + ε) (y), needed only by the TD loss's backward,
+    can run beside the joint critic forward;
+  * the critic's optimiser step and the soft target update, which nothing reads until the next
+    update, can run beside the actor's backward.
+``on_stream`` marks such a function for XLA's stream annotation (jax's ``compute_on2`` with
+``gpu_stream:N``). XLA honours it only with ``--xla_gpu_experimental_stream_annotation=true``
+in ``XLA_FLAGS`` before the backend starts (``ensure_xla_flag``); without the flag, and on the
+CPU, the function runs inline with the same arithmetic.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+import jax
+from jax._src import core  # MemorySpace: compute_on2 asks where each output lives
+from jax.experimental.compute_on import compute_on2
+
+XLA_FLAG = "--xla_gpu_experimental_stream_annotation=true"
+
+
+def on_stream(fn: Callable, stream: int) -> Callable:
+    """``fn`` (arrays in, a pytree of arrays out) annotated to run on GPU stream ``stream``
+    (>= 1; 0 is the main stream). Differentiable and vmappable (compute_on2's rules)."""
+    if stream < 1:
+        raise ValueError(f"stream={stream}; allowed: an integer >= 1 (0 is the main stream)")
+
+    def wrapped(*args):
+        out = jax.eval_shape(fn, *args)
+        spaces = jax.tree.map(lambda _: core.MemorySpace.Device, out)
+        return compute_on2(fn, compute_type=f"gpu_stream:{stream}", out_memory_spaces=spaces)(*args)
+
+    return wrapped
+
+
+def ensure_xla_flag() -> bool:
+    """Add ``XLA_FLAG`` to ``XLA_FLAGS`` unless present. Returns False (and leaves the
+    environment alone) when jax's backends already started, where the flag can no longer act."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_gpu_experimental_stream_annotation" in flags:
+        return True
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {XLA_FLAG}".strip()
+    return True
