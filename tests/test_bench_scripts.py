@@ -113,3 +113,12 @@ def test_pallas_tile_variant_options_parse_and_are_refused_without_pallas():
         parse_variant("bfloat16:fused:pallas.cols=32")
     with pytest.raises(SystemExit, match=r"pallas.rows='48'.*allowed: 16, 32, 64"):
         parse_variant("bfloat16:fused:network.gru_impl=pallas,pallas.rows=48")
+
+
+def test_side_streams_variant_parses():
+    sys.path.insert(0, str(ROOT))
+    from experiments.bench.train_throughput import parse_variant
+
+    assert parse_variant("bfloat16:fused:agent.side_streams=true")[2]["agent"] == {"side_streams": True}
+    with pytest.raises(SystemExit, match=r"agent.side_streams='on'.*allowed: true, false"):
+        parse_variant("bfloat16:fused:agent.side_streams=on")

@@ -52,8 +52,36 @@ def test_counts_of_a_known_module():
                                                "fusion": 2, "custom-call": 1, "tuple": 1}
     s = kernel_stats(MODULE)
     assert s["entry_launches"] == 1  # the while; tuple/gte/constant/parameter launch nothing
-    assert s["while_bodies"] == [{"name": "body", "launches": 3, "condition_launches": 1}]
+    assert s["while_bodies"] == [{"name": "body", "launches": 3, "side_launches": 0, "condition_launches": 1}]
     assert s["largest_body_opcodes"] == {"fusion": 2, "custom-call": 1}
+
+
+STREAMS = MODULE.replace(
+    "%g = f32[4]{0} custom-call(%f), custom_call_target=\"__cublas$gemm\"",
+    "%g = f32[4]{0} call(%f), to_apply=%inline\n"
+    "  %as = ((f32[4]{0}), f32[4]{0}) async-start(%f), calls=%side\n"
+    "  %ad = f32[4]{0} async-done(%as)").replace("%h = f32[4]{0} fusion(%g)", "%h = f32[4]{0} fusion(%ad)") \
+    .replace("%cond (s:", """%inline (q: f32[4]) -> f32[4] {
+  %q = f32[4]{0} parameter(0)
+  ROOT %k = f32[4]{0} custom-call(%q), custom_call_target="__cublas$gemm"
+}
+
+%side (q: f32[4]) -> f32[4] {
+  %q = f32[4]{0} parameter(0)
+  %k1 = f32[4]{0} custom-call(%q), custom_call_target="__cublas$gemm"
+  ROOT %k2 = f32[4]{0} fusion(%k1), kind=kLoop, calls=%fused_computation
+}
+
+%cond (s:""")
+
+
+def test_calls_and_async_starts_count_what_they_run():
+    """A call counts its computation's launches, an async-start (a side stream) its
+    computation's, reported as side launches; the wrappers themselves launch nothing."""
+    s = kernel_stats(STREAMS)
+    # body: 2 fusions + the call's 1 GEMM + the async computation's GEMM and fusion
+    assert s["while_bodies"] == [{"name": "body", "launches": 5, "side_launches": 2, "condition_launches": 1}]
+    assert s["entry_launches"] == 1
 
 
 def test_scan_body_is_the_largest_while_body():

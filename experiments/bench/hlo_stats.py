@@ -8,7 +8,10 @@ average cost of a kernel, which tells a latency-bound update (many kernels of a 
 FLOP-bound one.
 
 Fused computations (``%fused_*``) and the small reducer regions that other instructions apply
-are not counted on their own: they run inside the instruction that calls them.
+are not counted on their own: they run inside the instruction that calls them. A ``call`` or an
+``async-start`` (what ``agent.side_streams``' stream annotations become) launches nothing
+itself; the launches of the computation it runs count where it stands, and a body's
+``side_launches`` says how many of its launches sit behind an ``async-start`` (another stream).
 """
 
 from __future__ import annotations
@@ -25,6 +28,9 @@ _INSTR = re.compile(r"^\s+(ROOT\s+)?%[\w.\-]+\s*=\s*(.*)$")
 _OPCODE = re.compile(r"([a-z][a-z0-9\-]*)\(")
 _BODY = re.compile(r"body=%([\w.\-]+)")
 _COND = re.compile(r"condition=%([\w.\-]+)")
+_CALLEE = {"call": re.compile(r"to_apply=%([\w.\-]+)"), "async-start": re.compile(r"calls=%([\w.\-]+)")}
+# Wrappers: a call runs its computation inline, async-start/-done bracket one on another stream.
+WRAPPERS = frozenset({"call", "async-start", "async-update", "async-done"})
 
 
 def _opcode(rhs: str) -> str | None:
@@ -68,6 +74,7 @@ def parse(text: str) -> dict:
     """→ {"computations": {name: Counter(opcode)}, "entry": name, "while_bodies": [names],
     "while_conditions": {body name: condition name}}."""
     comps: dict[str, Counter] = {}
+    calls: dict[str, list[tuple[str, str]]] = {}
     entry, bodies, conds = None, [], {}
     for cur, is_entry, op, line in _instructions(text):
         if op is None:  # computation header
@@ -76,6 +83,10 @@ def parse(text: str) -> dict:
                 entry = cur
             continue
         comps[cur][op] += 1
+        if op in _CALLEE:
+            m = _CALLEE[op].search(line)
+            if m:
+                calls.setdefault(cur, []).append((op, m.group(1)))
         if op == "while":
             b, c = _BODY.search(line), _COND.search(line)
             if b:
@@ -83,11 +94,26 @@ def parse(text: str) -> dict:
                 if c:
                     conds[b.group(1)] = c.group(1)
     return {"computations": comps, "entry": entry, "while_bodies": bodies,
-            "while_conditions": conds}
+            "while_conditions": conds, "calls": calls}
 
 
 def _launches(c: Counter) -> int:
-    return sum(n for op, n in c.items() if op not in FREE)
+    return sum(n for op, n in c.items() if op not in FREE and op not in WRAPPERS)
+
+
+def _total(p: dict, name: str, side: bool = False, _seen: frozenset = frozenset()) -> int:
+    """Launches of computation ``name`` with those of the computations its calls and
+    async-starts run; ``side``: only those behind an async-start."""
+    if name in _seen:
+        return 0
+    own = 0 if side else _launches(p["computations"].get(name, Counter()))
+    seen = _seen | {name}
+    for op, callee in p["calls"].get(name, ()):
+        if side and op == "async-start":
+            own += _total(p, callee, False, seen)
+        else:
+            own += _total(p, callee, side, seen)
+    return own
 
 
 def kernel_stats(text: str) -> dict:
@@ -97,11 +123,11 @@ def kernel_stats(text: str) -> dict:
     regions) are not listed."""
     p = parse(text)
     comps = p["computations"]
-    bodies = sorted(set(p["while_bodies"]), key=lambda b: -_launches(comps.get(b, Counter())))
+    bodies = sorted(set(p["while_bodies"]), key=lambda b: -_total(p, b))
     conds = p["while_conditions"]
-    out = {"entry_launches": _launches(comps.get(p["entry"], Counter())),
-           "while_bodies": [{"name": b, "launches": _launches(comps.get(b, Counter())),
-                             "condition_launches": _launches(comps.get(conds.get(b, ""), Counter()))}
+    out = {"entry_launches": _total(p, p["entry"]) if p["entry"] else 0,
+           "while_bodies": [{"name": b, "launches": _total(p, b), "side_launches": _total(p, b, side=True),
+                             "condition_launches": _total(p, conds[b]) if b in conds else 0}
                             for b in bodies]}
     if bodies:
         mix = comps.get(bodies[0], Counter())

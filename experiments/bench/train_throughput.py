@@ -85,6 +85,8 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
     per_update = body["launches"] + body["condition_launches"] if body else None
     return {"compile_s": compile_s, "updates_per_s": n_updates / best,
             "ms_per_update": 1e3 * best / n_updates, "kernels_per_update": per_update,
+            # of them on a side stream (agent.side_streams; hlo_stats counts async-starts' work)
+            "side_stream_kernels_per_update": body["side_launches"] if body else None,
             "us_per_kernel": 1e6 * best / n_updates / per_update if per_update else None,
             "update_body_opcodes": kernels.get("largest_body_opcodes"), "ts": ts}
 
