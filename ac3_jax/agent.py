@@ -349,8 +349,8 @@ class Agent:
         return jax.tree.map(lambda *p: jnp.stack(p), *copies)
 
     def _side(self, fn, stream: int):
-        """``fn`` on side GPU stream ``stream`` with ``cfg.side_streams``, else ``fn``."""
-        return streams.on_stream(fn, stream) if self.cfg.side_streams else fn
+        """``fn`` on side GPU stream ``stream`` with ``cfg.side_streams`` on a GPU, else ``fn``."""
+        return streams.on_stream(fn, stream) if self.cfg.side_streams and streams.active() else fn
 
     @staticmethod
     def _step(tx, grads, opt_state, params):

@@ -197,6 +197,12 @@ class TrainConfig:
     updates_per_iter: int = 256
     """U: gradient updates per jitted iteration. The paper's ratio (1 update per env transition)
     is U = E·num_envs."""
+    presample_block: int = 0
+    """Draw the replay batches of this many consecutive updates in one vmapped sample before
+    they run (an inner scan of that many updates), so the sampling's ~20 small kernels leave
+    the chain that one update is (experiments/NOTES.md, "Trainer"). The same keys, batches and
+    updates as 0 (each update draws its own batch), bit for bit; memory: that many batches at
+    once (pixels: keep it small). Must divide updates_per_iter. 0: off."""
     total_env_steps: int = 200_000
     """Stop after this many env transitions (for method=bc: this many updates)."""
     max_wall_s: float = 0.0
@@ -350,6 +356,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
         v = getattr(cfg, name)
         need(v > 0, f"{name}={v} must be > 0")
     need(cfg.execution in ("ensemble", "open_loop"), f"execution={cfg.execution!r}; allowed: 'ensemble', 'open_loop'")
+    need(cfg.presample_block >= 0 and (cfg.presample_block == 0 or cfg.updates_per_iter % cfg.presample_block == 0),
+         f"presample_block={cfg.presample_block}; allowed: 0 (off) or a divisor of updates_per_iter={cfg.updates_per_iter}")
     need(cfg.max_wall_s >= 0, f"max_wall_s={cfg.max_wall_s} must be >= 0 (0: no limit)")
     need(cfg.video_episodes >= 0, f"video_episodes={cfg.video_episodes} must be >= 0")
     need(cfg.video_size >= 8, f"video_size={cfg.video_size} must be >= 8")

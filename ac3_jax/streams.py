@@ -9,8 +9,9 @@ not feed the chain that follows them:
     update, can run beside the actor's backward.
 ``on_stream`` marks such a function for XLA's stream annotation (jax's ``compute_on2`` with
 ``gpu_stream:N``). XLA honours it only with ``--xla_gpu_experimental_stream_annotation=true``
-in ``XLA_FLAGS`` before the backend starts (``ensure_xla_flag``); without the flag, and on the
-CPU, the function runs inline with the same arithmetic.
+in ``XLA_FLAGS`` before the backend starts (``ensure_xla_flag``); without the flag it runs
+inline with the same arithmetic. On the CPU the agent does not mark anything (``active``): there
+the marked functions stay un-inlined calls, and the update ran at half the speed (bench --small).
 """
 
 from __future__ import annotations
@@ -37,6 +38,11 @@ def on_stream(fn: Callable, stream: int) -> Callable:
         return compute_on2(fn, compute_type=f"gpu_stream:{stream}", out_memory_spaces=spaces)(*args)
 
     return wrapped
+
+
+def active() -> bool:
+    """Whether marking for side streams can pay: the default backend is a GPU."""
+    return jax.default_backend() == "gpu"
 
 
 def ensure_xla_flag() -> bool:

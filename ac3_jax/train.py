@@ -323,19 +323,60 @@ class Trainer:
                 next_obs["pixels"] = augment.random_shift(k_n, next_obs["pixels"], cfg.augment_pad)
         return batch.replace(obs=obs, next_obs=next_obs)
 
-    def _update_step(self, ts: TrainState, const: Constants, tables=None,
-                     hyper: Hyper | None = None):
-        key, k_s, k_u, k_a = jax.random.split(ts.key, 4)
-        batch = self._sample(ts.online, const, k_s, tables, hyper=hyper)
+    def _batches(self, online, const, k_s, k_a, tables=None, hyper: Hyper | None = None):
+        """One update's (batch, actor batch or None) from its two sampling keys."""
+        batch = self._sample(online, const, k_s, tables, hyper=hyper)
         actor_batch = None
         if self.cfg.method == "ac3" and self.cfg.agent.actor_batch == "success":
-            actor_batch = self._sample(ts.online, const, k_a, tables, success_only=True,
-                                       hyper=hyper)
-        agent, m = self.agent.update(ts.agent, batch, k_u, actor_batch,
+            actor_batch = self._sample(online, const, k_a, tables, success_only=True, hyper=hyper)
+        return batch, actor_batch
+
+    def _apply_update(self, agent, batch, actor_batch, k_u, hyper: Hyper | None = None):
+        agent, m = self.agent.update(agent, batch, k_u, actor_batch,
                                      lambda_q=None if hyper is None else hyper.lambda_q)
         m["batch/valid_frac"] = batch.valid.mean()
         m["batch/success_frac"] = jnp.logical_and(batch.valid, batch.success).mean()
+        return agent, m
+
+    def _update_step(self, ts: TrainState, const: Constants, tables=None,
+                     hyper: Hyper | None = None):
+        key, k_s, k_u, k_a = jax.random.split(ts.key, 4)
+        batch, actor_batch = self._batches(ts.online, const, k_s, k_a, tables, hyper)
+        agent, m = self._apply_update(ts.agent, batch, actor_batch, k_u, hyper)
         return ts.replace(agent=agent, key=key), (m, batch)
+
+    def _updates(self, ts: TrainState, const: Constants, tables, length: int,
+                 hyper: Hyper | None = None):
+        """``length`` updates in a scan: (new state, their metrics stacked [length]). With
+        ``cfg.presample_block`` = k, blocks of k updates whose batches are drawn first, all in
+        one vmapped sample, from the keys the k ``_update_step`` calls would split."""
+        k = self.cfg.presample_block
+        if k == 0:
+            def upd(c, _):
+                c, (m, _) = self._update_step(c, const, tables, hyper)
+                return c, m
+
+            return jax.lax.scan(upd, ts, None, length=length)
+        if length % k:
+            raise ValueError(f"presample_block={k} must divide the {length} updates of the scan")
+
+        def split(key, _):
+            key, k_s, k_u, k_a = jax.random.split(key, 4)
+            return key, (k_s, k_u, k_a)
+
+        def block(c, _):
+            key, (ks, ku, ka) = jax.lax.scan(split, c.key, None, length=k)
+            batches = jax.vmap(lambda a, b: self._batches(c.online, const, a, b, tables, hyper))(ks, ka)
+
+            def one(agent, xs):
+                (batch, actor_batch), k_u = xs
+                return self._apply_update(agent, batch, actor_batch, k_u, hyper)
+
+            agent, ms = jax.lax.scan(one, c.agent, (batches, ku))
+            return c.replace(agent=agent, key=key), ms
+
+        ts, ms = jax.lax.scan(block, ts, None, length=length // k)
+        return ts, jax.tree.map(lambda x: x.reshape(length, *x.shape[2:]), ms)
 
     def _iteration_impl(self, ts: TrainState, const: Constants, hyper: Hyper | None = None):
         self.trace_count += 1  # Python side effect: runs only while tracing
@@ -348,11 +389,7 @@ class Trainer:
 
         tables = self._tables(ts.online, const, hyper)
 
-        def upd(c, _):
-            c, (m, _) = self._update_step(c, const, tables, hyper)
-            return c, m
-
-        ts, upd_ms = jax.lax.scan(upd, ts, None, length=cfg.updates_per_iter)
+        ts, upd_ms = self._updates(ts, const, tables, cfg.updates_per_iter, hyper)
         m = {k: v.mean(0) for k, v in upd_ms.items() if not k.endswith("target_q_max")}
         for k, v in upd_ms.items():
             if k.endswith("target_q_max"):

@@ -473,11 +473,15 @@ def test_act_ascent_after_gates_on_the_update_count():
 
 
 @pytest.mark.parametrize("encoder_sharing", ["separate", "critic"])
-def test_side_streams_give_the_same_update(encoder_sharing):
+def test_side_streams_give_the_same_update(encoder_sharing, monkeypatch):
     """agent.side_streams: the target twins' forward and the critic's optimiser step + soft
     update marked for side GPU streams give the single-stream update (the same arithmetic, so
     equal up to float reassociation), also vmapped over seeds, and the CUDA lowering carries
-    the two stream annotations (the default's has none)."""
+    the two stream annotations (the default's has none). The agent marks nothing on the CPU
+    (streams.active), so the marking is forced on here."""
+    from ac3_jax import streams
+    assert not streams.active()  # the suite runs on the CPU
+    monkeypatch.setattr(streams, "active", lambda: True)
     base = _agent(encoder_sharing=encoder_sharing)
     side = _agent(encoder_sharing=encoder_sharing, side_streams=True)
     batch = _batch(jax.random.PRNGKey(21))

@@ -168,6 +168,8 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(method="bc", agent=AgentConfig(act_ascent_steps=2)), "agent.act_ascent_steps"),
         (dict(agent=AgentConfig(act_ascent_eta=-0.1)), "agent.act_ascent_eta"),
         (dict(agent=AgentConfig(act_ascent_after=-1)), "agent.act_ascent_after"),
+        (dict(presample_block=3), "presample_block"),  # 3 does not divide the 256 updates
+        (dict(presample_block=-1), "presample_block"),
     ],
 )
 def test_bad_config_names_field(change, field):
@@ -401,3 +403,31 @@ def test_eval_ascent_bad_config_names_field():
                           (dict(eval_ascent_eta=0.0), "eval_ascent_eta")):
         with pytest.raises(ValueError, match=field):
             validate(dataclasses.replace(TrainConfig(num_envs=2, buffer_size=1000), **change))
+
+
+@pytest.mark.parametrize("method,actor_batch", [("ac3", "shared"), ("ac3", "success"), ("bc", "shared")])
+def test_presampled_batches_give_the_same_iterations(probe, tmp_path, method, actor_batch):
+    """presample_block: the batches of k updates drawn at once (vmapped) give the same keys,
+    batches, updates and metrics as one draw per update, bit for bit, and compile once."""
+    env, mk, demos = probe
+    kw = dict(method=method, updates_per_iter=4, agent=AgentConfig(batch_size=8, chunk_len=4, nstep=2,
+                                                                  actor_batch=actor_batch))
+    runs = []
+    for k in (0, 2, 4):
+        tr = Trainer(tiny_config(tmp_path / str(k), presample_block=k, **kw), mk, demos)
+        ts, const, _ = tr.init(jax.random.PRNGKey(3))
+        ms = []
+        for _ in range(3):
+            ts, m = tr.iteration(ts, const)
+            ms.append(m)
+        assert tr.compile_count == 1
+        runs.append((ts, ms))
+    (ts0, ms0), *rest = runs
+    for ts, ms in rest:
+        for a, b in zip(jax.tree.leaves(ts), jax.tree.leaves(ts0)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        for m, m0 in zip(ms, ms0):
+            assert set(m) == set(m0)
+            for key in m0:
+                np.testing.assert_array_equal(np.asarray(m[key]), np.asarray(m0[key]))
+    assert int(ts0.agent.updates) == 12

@@ -51,11 +51,8 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
     def run(ts, const):
         tables = trainer._tables(ts.online, const)
 
-        def body(c, _):
-            c, (m, _) = trainer._update_step(c, const, tables)
-            return c, m["critic/loss"] if "critic/loss" in m else m["actor/loss"]
-
-        return jax.lax.scan(body, ts, None, length=n_updates)
+        ts, m = trainer._updates(ts, const, tables, n_updates)  # the trainer's own update scan
+        return ts, m["critic/loss"] if "critic/loss" in m else m["actor/loss"]
 
     if seeds > 1:
         ts, const = stack([(ts, const) for _ in range(seeds)])
@@ -93,6 +90,8 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
 
 VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_joint_pass": ("true", "false"),
                    "agent.side_streams": ("true", "false"),
+                   # TrainConfig.presample_block; must divide --updates (the timed scan's length)
+                   "train.presample_block": ("0", "8", "25", "50", "100", "200"),
                    "network.gru_impl": ("autodiff", "custom", "pallas"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic"),
                    # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)
@@ -109,7 +108,7 @@ def parse_variant(v: str) -> tuple[str, bool, dict]:
     if dtype not in ("float32", "bfloat16") or order not in ("fused", "sequential"):
         raise SystemExit(f"--variants: {v!r} is not DTYPE:ORDER[:FIELD=VALUE,...] with DTYPE in "
                          "(float32, bfloat16) and ORDER in (fused, sequential)")
-    extra = {"agent": {}, "network": {}, "pallas": {}}
+    extra = {"agent": {}, "network": {}, "pallas": {}, "train": {}}
     for item in (parts[2].split(",") if len(parts) > 2 and parts[2] else []):
         key, _, val = item.partition("=")
         if key not in VARIANT_OPTIONS:
@@ -119,6 +118,9 @@ def parse_variant(v: str) -> tuple[str, bool, dict]:
         group, field = key.split(".")
         if group == "pallas":
             extra[group][PALLAS_TILE[key]] = int(val)
+            continue
+        if group == "train":
+            extra[group][field] = int(val)
             continue
         extra[group][field] = (val == "true") if VARIANT_OPTIONS[key] == ("true", "false") else val
     if extra["pallas"] and extra["network"].get("gru_impl") != "pallas":
@@ -164,6 +166,10 @@ def main():
     small = (dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16, chunk_len=4, nstep=2))
              if args.small else {})
     variants = [parse_variant(v) for v in args.variants]
+    for v, (_, _, extra) in zip(args.variants, variants):
+        k = extra["train"].get("presample_block", 0)
+        if k and args.updates % k:
+            raise SystemExit(f"--variants: train.presample_block={k} in {v!r} must divide --updates={args.updates}")
     if any(extra["agent"].get("side_streams") for _, _, extra in variants):
         from ac3_jax import streams
 
@@ -186,7 +192,9 @@ def main():
             base_net = small.get("network", preset_cfg.network)
             agent = dataclasses.replace(base_agent, batch_size=bs, fused_update=fused, **extra["agent"])
             net = dataclasses.replace(base_net, dtype=dtype, **extra["network"])
-            ov = dict(small, agent=agent, network=net, reward=RewardConfig(shaping="none"))
+            # presample_block must divide updates_per_iter, which the update-only rows do not use
+            train_ov = dict(extra["train"], updates_per_iter=args.updates) if extra["train"] else {}
+            ov = dict(small, agent=agent, network=net, reward=RewardConfig(shaping="none"), **train_ov)
             cfg, env, arrays, mk = build(args.task, args.preset, ov, env_options)
             tr = Trainer(cfg, mk, arrays)
             ts, const, _ = tr.init(jax.random.PRNGKey(0))
@@ -200,7 +208,7 @@ def main():
                 r = time_updates(tr, ts, const, args.updates, args.repeats, S, hlo_path)
                 ts = unstack(r.pop("ts"), 0) if S > 1 else r.pop("ts")
                 row = {"batch_size": bs, "dtype": dtype, "update_order": "fused" if fused else "sequential",
-                       "options": {f"{g}.{k}": v for g in ("agent", "network") for k, v in extra[g].items()},
+                       "options": {f"{g}.{k}": v for g in ("agent", "network", "train") for k, v in extra[g].items()},
                        "gru_impl": cfg.network.gru_impl,
                        **({"pallas_tile": {k: getattr(gru_pallas, k) for k in PALLAS_TILE.values()}}
                           if cfg.network.gru_impl == "pallas" else {}), "flat_optimizer": cfg.agent.flat_optimizer,
