@@ -446,3 +446,24 @@ def test_nC_ablation_is_two_vmapped_programs():
     args = xrun.build_parser().parse_args(["--ablation", "nC", "--seeds", "0", "--vmap-seeds",
                                            "--set", "ac3-n8C16:agent.gamma=0.9"])
     assert [len(g) for g in xrun.group_specs(xrun.plan(args)[1])] == [3, 1, 1]
+
+
+def test_vmapped_iteration_with_presampled_batches_matches(setup):
+    """presample_block under the seeds' vmap: the same states and metrics as one draw per
+    update (the CLI's --vmap-seeds path with the option on)."""
+    cfg, mk, demos = setup
+    k = cfg.updates_per_iter // 2  # two presampled blocks per iteration
+    assert k >= 2 and cfg.updates_per_iter % k == 0
+    outs = []
+    for c in (cfg, dataclasses.replace(cfg, presample_block=k)):
+        tr = Trainer(c, mk, demos)
+        ts, const = stack([tuple(tr.init(jax.random.PRNGKey(s))[:2]) for s in (0, 1)])
+        for _ in range(2):
+            ts, m = tr.vmapped_iteration(ts, const)
+        outs.append((ts, m))
+    (ts0, m0), (ts1, m1) = outs
+    for a, b in zip(jax.tree.leaves(ts1), jax.tree.leaves(ts0)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert set(m1) == set(m0)
+    for key in m0:
+        np.testing.assert_array_equal(np.asarray(m1[key]), np.asarray(m0[key]))
