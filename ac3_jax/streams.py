@@ -45,6 +45,16 @@ def active() -> bool:
     return jax.default_backend() == "gpu"
 
 
+def ensure_xla_flag_if_asked(argv) -> bool:
+    """``ensure_xla_flag`` when a command line asks for ``agent.side_streams`` (any spelling:
+    ``--agent.side-streams``, ``--set agent.side_streams=true``, a bench variant). The entry
+    points (the trainer's CLI, ``experiments.run`` and its workers, the bench) call it first,
+    before anything starts jax's backend. False: not asked for, or too late."""
+    if any("side-streams" in a or "side_streams" in a for a in argv):
+        return ensure_xla_flag()
+    return False
+
+
 def ensure_xla_flag() -> bool:
     """Add ``XLA_FLAG`` to ``XLA_FLAGS`` unless present. Returns False (and leaves the
     environment alone) when jax's backends already started, where the flag can no longer act."""

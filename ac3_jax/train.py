@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ac3_jax import augment, ensemble, framestack, goal, replay, targets
+from ac3_jax import augment, ensemble, framestack, goal, replay, streams, targets
 from ac3_jax.agent import (Agent, AgentState, ActionNorm, ObsNorm, action_norm_from_demos,
                            obs_norm_from_demos)
 from ac3_jax.checkpoint import Checkpointer
@@ -732,10 +732,7 @@ def build_config(argv: list[str] | None = None) -> TrainConfig:
     from ac3_jax.config import load_preset
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    if any("side-streams" in a or "side_streams" in a for a in argv):
-        from ac3_jax import streams
-
-        streams.ensure_xla_flag()  # before jax.default_backend() below starts the backend
+    streams.ensure_xla_flag_if_asked(argv)  # before jax.default_backend() below starts the backend
     preset = None
     for i, a in enumerate(argv):
         if a == "--preset" and i + 1 < len(argv):

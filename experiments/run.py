@@ -983,6 +983,9 @@ def main(argv: list[str] | None = None) -> dict:
     """Returns {"summary": grid summary, "status": {run folder: skipped|trained|resumed|failed},
     "grid_dir": path}."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    from ac3_jax import streams
+
+    streams.ensure_xla_flag_if_asked(argv)  # --set agent.side_streams=true; before jax starts
     args = build_parser().parse_args(argv)
     name, specs = plan(args)
     out_root = Path(args.out_root) if args.out_root else DEFAULT_OUT_ROOT

@@ -534,3 +534,8 @@ def test_ensure_xla_flag_adds_the_stream_flag_once(monkeypatch):
     assert not streams.ensure_xla_flag() and os.environ["XLA_FLAGS"] == ""
     with pytest.raises(ValueError, match="stream=0"):
         streams.on_stream(lambda x: x, 0)
+    # the entry points' check: only a command line that names the option adds the flag
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+    assert not streams.ensure_xla_flag_if_asked(["--preset", "paper"]) and os.environ["XLA_FLAGS"] == ""
+    assert streams.ensure_xla_flag_if_asked(["--set", "agent.side_streams=true"])
+    assert os.environ["XLA_FLAGS"] == streams.XLA_FLAG

@@ -101,18 +101,12 @@ def _launches(c: Counter) -> int:
     return sum(n for op, n in c.items() if op not in FREE and op not in WRAPPERS)
 
 
-def _total(p: dict, name: str, side: bool = False, _seen: frozenset = frozenset()) -> int:
+def _total(p: dict, name: str, side: bool = False) -> int:
     """Launches of computation ``name`` with those of the computations its calls and
-    async-starts run; ``side``: only those behind an async-start."""
-    if name in _seen:
-        return 0
+    async-starts run (HLO has no recursion); ``side``: only those behind an async-start."""
     own = 0 if side else _launches(p["computations"].get(name, Counter()))
-    seen = _seen | {name}
     for op, callee in p["calls"].get(name, ()):
-        if side and op == "async-start":
-            own += _total(p, callee, False, seen)
-        else:
-            own += _total(p, callee, side, seen)
+        own += _total(p, callee, side and op != "async-start")
     return own
 
 

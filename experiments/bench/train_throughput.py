@@ -78,6 +78,8 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
     best = min(times)
     # The scan's body is one update: its launches (+ the loop condition's) run one after the
     # other, so time per update / launches is the mean cost of one (experiments/bench/hlo_stats.py).
+    # With train.presample_block the largest body is the inner scan's update, without the
+    # block's sampling (in the outer body, once per block).
     body = kernels["while_bodies"][0] if kernels["while_bodies"] else None
     per_update = body["launches"] + body["condition_launches"] if body else None
     return {"compile_s": compile_s, "updates_per_s": n_updates / best,
@@ -166,14 +168,9 @@ def main():
     small = (dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16, chunk_len=4, nstep=2))
              if args.small else {})
     variants = [parse_variant(v) for v in args.variants]
-    for v, (_, _, extra) in zip(args.variants, variants):
-        k = extra["train"].get("presample_block", 0)
-        if k and args.updates % k:
-            raise SystemExit(f"--variants: train.presample_block={k} in {v!r} must divide --updates={args.updates}")
-    if any(extra["agent"].get("side_streams") for _, _, extra in variants):
-        from ac3_jax import streams
+    from ac3_jax import streams
 
-        streams.ensure_xla_flag()  # before the first jax.devices() starts the backend
+    streams.ensure_xla_flag_if_asked(args.variants)  # before the first jax.devices() starts the backend
     results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
                "jax": jax.__version__, "date": datetime.now(timezone.utc).isoformat(),
                "command": " ".join(sys.argv), "xla_flags": os.environ.get("XLA_FLAGS", ""),
