@@ -242,7 +242,9 @@ class Agent:
            themselves: copy 0 scores the executed chunk (TD loss, parameter gradients), copy 1
            scores π(s) (actor's Q term: gradients reach π(s) only).
         With ``cfg.target_in_joint_pass`` step 2 is copy 2 of step 3's pass (the target twins,
-        gradient stopped), so the target costs no chained GRU forward of its own."""
+        gradient stopped), so the target costs no chained GRU forward of its own. With
+        ``cfg.split_critic_pass`` step 3's copies are two passes: steps 2 and the TD pass as one
+        function (side stream 1 under ``cfg.side_streams``), the Q pass on the main stream."""
         if self.shared_encoder:
             return self._fused_grads_shared(state, batch, key, actor_batch, lambda_q)
         cfg = self.cfg
@@ -256,12 +258,24 @@ class Agent:
         merged = cfg.target_in_joint_pass
         if merged:  # the target twins become copy 2 of the joint pass
             next_a = losses.smoothed_target_actions(next_a, key, cfg)
-        else:
+        elif not cfg.split_critic_pass:  # split: the TD side computes y itself
             def target_fn(tp, na, b, k):
                 return losses.critic_target(self.critic_apply, tp, na, b, k, cfg)
 
             y = self._side(target_fn, 1)(state.critic_target, next_a, batch, key)
         target = losses.distill_target(lambda a: self.critic_apply(state.critic, ab.obs, a), pred, cfg)
+        if cfg.split_critic_pass:
+            def td_grads(cp, tp, na, b, k):
+                y = losses.critic_target(self.critic_apply, tp, na, b, k, cfg)
+                return jax.value_and_grad(
+                    lambda p: losses.td_loss(self.critic_apply(p, b.obs, b.actions), y, b.valid),
+                    has_aux=True)(cp)
+
+            (_, m_c), g_c = self._side(td_grads, 1)(state.critic, state.critic_target, next_a, batch, key)
+            g_pred, m_a = self._actor_q_grad(
+                lambda cp, a: self.critic_apply(cp, ab.obs, a), state, pred, ab, lam_q, target)
+            (g_a,) = actor_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+            return g_c, g_a, {**m_c, **m_a}
 
         def joint(critic_params, pred):
             stacked = self._joint_critics(critic_params, state, merged)
@@ -313,13 +327,39 @@ class Agent:
         merged = cfg.target_in_joint_pass
         if merged:  # the target twins become copy 2 of the joint pass
             next_a = losses.smoothed_target_actions(next_a, key, cfg)
-        else:
+        elif not cfg.split_critic_pass:  # split: the TD side computes y itself
             def target_fn(tp, f, na, b, k):
                 return losses.critic_target(lambda p, _obs, a: self.critic_feat_apply(p, f, a),
                                             tp, na, b, k, cfg)
 
             y = self._side(target_fn, 1)(state.critic_target, f_next, next_a, batch, key)
         target = losses.distill_target(lambda a: self.critic_feat_apply(state.critic, f_ab, a), pred, cfg)
+        if cfg.split_critic_pass:
+            def td_grads(cp, tp, f, fn, na, b, k):
+                y = losses.critic_target(lambda p, _obs, a: self.critic_feat_apply(p, fn, a),
+                                         tp, na, b, k, cfg)
+                return jax.value_and_grad(
+                    lambda p, f_: losses.td_loss(self.critic_feat_apply(p, f_, b.actions), y, b.valid),
+                    argnums=(0, 1), has_aux=True)(cp, f)
+
+            (_, m_c), (g_c, g_f) = self._side(td_grads, 1)(
+                state.critic, state.critic_target, f_c, f_next, next_a, batch, key)
+            g_pred, m_a = self._actor_q_grad(
+                lambda cp, a: self.critic_feat_apply(cp, f_ab, a), state, pred, ab, lam_q, target)
+        else:
+            g_c, g_pred, g_f, m_c, m_a = self._joint_grads_shared(
+                state, batch, ab, pred, next_a, f_c, f_ab, f_next, merged, lam_q, target,
+                None if merged else y)
+        (g_trunk,) = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+        (g_enc,) = enc_vjp(g_f)
+        return g_c, {**g_trunk, "encoder": g_enc}, {**m_c, **m_a}
+
+    def _joint_grads_shared(self, state, batch, ab, pred, next_a, f_c, f_ab, f_next, merged,
+                            lam_q, target, y):
+        """The shared-encoder fused update's joint critic pass: (g_critic, g_pred, g_f_c, m_c,
+        m_a)."""
+        cfg = self.cfg
+        sg = jax.lax.stop_gradient
 
         def joint(critic_params, pred, f_c):
             feats, acts = ([f_c, f_ab, f_next], [batch.actions, pred, next_a]) if merged else \
@@ -329,13 +369,25 @@ class Agent:
             y_ = losses.target_from_next_q(sg(q[2]).min(0), batch, cfg) if merged else y
             l_c, m_c = losses.td_loss(q[0], y_, batch.valid)
             l_a, m_a = losses.actor_objective(pred, q[1].min(0), ab, cfg, lam_q, target)
-            return l_c + l_a, {**m_c, **m_a}
+            return l_c + l_a, (m_c, m_a)
 
-        (_, metrics), (g_c, g_pred, g_f) = jax.value_and_grad(
+        (_, (m_c, m_a)), (g_c, g_pred, g_f) = jax.value_and_grad(
             joint, argnums=(0, 1, 2), has_aux=True)(state.critic, pred, f_c)
-        (g_trunk,) = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
-        (g_enc,) = enc_vjp(g_f)
-        return g_c, {**g_trunk, "encoder": g_enc}, metrics
+        return g_c, g_pred, g_f, m_c, m_a
+
+    def _actor_q_grad(self, q_fn, state: AgentState, pred, ab, lam_q, target):
+        """``split_critic_pass``'s actor side: (∂ actor objective / ∂π(s), metrics), the Q term
+        from ``q_fn(critic params, chunks)`` with the critic's parameters gradient-stopped (only
+        π(s) gets a cotangent, as in the joint pass's copy 1); no critic pass when λ_Q adds no
+        Q term."""
+        critic = jax.tree.map(jax.lax.stop_gradient, state.critic)
+
+        def objective(a):
+            q_pi = q_fn(critic, a).min(0) if losses._has_q_term(lam_q) else None
+            return losses.actor_objective(a, q_pi, ab, self.cfg, lam_q, target)
+
+        (_, m_a), g_pred = jax.value_and_grad(objective, has_aux=True)(pred)
+        return g_pred, m_a
 
     @staticmethod
     def _joint_critics(critic_params, state: AgentState, with_target: bool):

@@ -154,6 +154,14 @@ class AgentConfig:
     arithmetic; on the CPU, or without ``--xla_gpu_experimental_stream_annotation=true`` in
     XLA_FLAGS (the trainer and the benchmark add it), the same single-stream program. For the
     latency-bound batch-256 update (experiments/NOTES.md, "Trainer")."""
+    split_critic_pass: bool = False
+    """With ``fused_update``: the TD pass (the online twins at the executed chunk, against the
+    target twins' y) and the actor's Q pass (the gradient-stopped twins at π(s)) as two critic
+    passes instead of one two-copy stacked pass. The same gradients and metrics. On one stream it
+    only adds a chained critic forward/backward; with ``side_streams`` the whole TD side (the
+    target's forward, the TD forward and backward) runs on side stream 1, beside the main
+    stream's Q pass, its action-only backward and the actor's backward (experiments/NOTES.md,
+    "Trainer", session 28)."""
     flat_optimizer: bool = False
     """Run each optimiser (and the global-norm clip) on all parameters raveled into one vector
     (``optax.flatten``): the same AdamW arithmetic in a few large kernels instead of a few per
@@ -314,6 +322,10 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          "agent.side_streams=True needs agent.fused_update=True (the sequential update's parts all chain)")
     need(not (a.side_streams and a.target_in_joint_pass),
          "agent.side_streams=True with agent.target_in_joint_pass=True; allowed: one of them (both move the target twins' forward)")
+    need(not (a.split_critic_pass and not a.fused_update),
+         "agent.split_critic_pass=True needs agent.fused_update=True (the sequential update's passes are already apart)")
+    need(not (a.split_critic_pass and a.target_in_joint_pass),
+         "agent.split_critic_pass=True with agent.target_in_joint_pass=True; allowed: one of them (one splits the joint pass, the other adds a copy to it)")
     need(not (a.target_in_joint_pass and not a.fused_update),
          "agent.target_in_joint_pass=True needs agent.fused_update=True (the sequential update has no joint critic pass)")
     need(cfg.network.gru_impl in ("autodiff", "custom", "pallas"),

@@ -512,6 +512,62 @@ def test_side_streams_give_the_same_update(encoder_sharing, monkeypatch):
     assert annotations(side) == {"1", "2"} and annotations(base) == set()
 
 
+@pytest.mark.parametrize("encoder_sharing", ["separate", "critic"])
+@pytest.mark.parametrize("own_actor_batch", [False, True])
+def test_split_critic_pass_gives_the_joint_pass_gradients(encoder_sharing, own_actor_batch, monkeypatch):
+    """agent.split_critic_pass: the TD pass and the actor's Q pass as two critic passes give the
+    joint pass's gradients and metrics, with y computed once (no second target forward), also
+    on side streams (marking forced on: the CUDA lowering carries both annotations); with
+    λ_Q = 0 the Q pass is gone."""
+    from ac3_jax import streams
+    kw = dict(encoder_sharing=encoder_sharing, actor_batch="success" if own_actor_batch else "shared")
+    base, split = _agent(**kw), _agent(split_critic_pass=True, **kw)
+    batch = _batch(jax.random.PRNGKey(31))
+    ab = _batch(jax.random.PRNGKey(32)).replace(success=jnp.ones((N,), bool)) if own_actor_batch else None
+    state = base.init(jax.random.PRNGKey(1), batch.obs)
+    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.8 + 0.01, state.critic))
+    key = jax.random.PRNGKey(7)
+    ref = jax.jit(base.fused_grads)(state, batch, key, ab)
+    got = jax.jit(split.fused_grads)(state, batch, key, ab)
+    for x, y in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(ref[:2])):
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+    assert set(got[2]) == set(ref[2])
+    for k in ref[2]:
+        np.testing.assert_allclose(got[2][k], ref[2][k], rtol=1e-5, atol=1e-6)
+
+    # y is computed once per update: one target-critic application in the traced program
+    calls = []
+    real = losses.critic_target
+    monkeypatch.setattr(losses, "critic_target", lambda *a, **k: calls.append(1) or real(*a, **k))
+    jax.make_jaxpr(split.fused_grads)(state, batch, key, ab)
+    assert len(calls) == 1
+
+    def dots(agent):
+        jx = jax.make_jaxpr(agent.fused_grads)(state, batch, key, ab)
+        return sum(e.primitive.name == "dot_general" for e in jx.jaxpr.eqns)
+    assert dots(_agent(split_critic_pass=True, lambda_q=0.0, **kw)) < dots(split)  # λ_Q = 0: no Q pass
+    # on side streams: the same update, the TD side on stream 1, the critic's step on stream 2
+    monkeypatch.setattr(streams, "active", lambda: True)
+    side = _agent(split_critic_pass=True, side_streams=True, **kw)
+    u_ref, m_ref = jax.jit(base.update)(state, batch, key, ab)
+    u_got, m_got = jax.jit(side.update)(state, batch, key, ab)
+    for x, y in zip(jax.tree.leaves(u_got), jax.tree.leaves(u_ref)):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+    for k in m_ref:
+        np.testing.assert_allclose(m_got[k], m_ref[k], rtol=1e-4, atol=1e-6)
+    text = jax.jit(side.update).trace(state, batch, key, ab).lower(lowering_platforms=("cuda",)).as_text()
+    assert all(f'_xla_stream_annotation = "{s}"' in text for s in ("1", "2"))
+
+
+def test_split_critic_pass_needs_the_fused_update_and_no_merged_target():
+    from ac3_jax.config import TrainConfig, validate
+    with pytest.raises(ValueError, match="agent.split_critic_pass.*fused_update"):
+        validate(TrainConfig(agent=AgentConfig(fused_update=False, split_critic_pass=True)))
+    with pytest.raises(ValueError, match="agent.split_critic_pass.*target_in_joint_pass"):
+        validate(TrainConfig(agent=AgentConfig(split_critic_pass=True, target_in_joint_pass=True)))
+    validate(TrainConfig(agent=AgentConfig(split_critic_pass=True, side_streams=True)))
+
+
 def test_side_streams_need_the_fused_update_and_no_merged_target():
     from ac3_jax.config import TrainConfig, validate
     with pytest.raises(ValueError, match="agent.side_streams.*fused_update"):
