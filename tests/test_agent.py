@@ -557,6 +557,13 @@ def test_split_critic_pass_gives_the_joint_pass_gradients(encoder_sharing, own_a
         np.testing.assert_allclose(m_got[k], m_ref[k], rtol=1e-4, atol=1e-6)
     text = jax.jit(side.update).trace(state, batch, key, ab).lower(lowering_platforms=("cuda",)).as_text()
     assert all(f'_xla_stream_annotation = "{s}"' in text for s in ("1", "2"))
+    # vmapped over two seeds' states, as ac3_jax.multiseed runs it
+    states = jax.tree.map(lambda a: jnp.stack([a, a]), state)
+    keys = jnp.stack([key, jax.random.PRNGKey(8)])
+    vg, _ = jax.jit(jax.vmap(side.update, in_axes=(0, None, 0, None)))(states, batch, keys, ab)
+    vr, _ = jax.jit(jax.vmap(base.update, in_axes=(0, None, 0, None)))(states, batch, keys, ab)
+    for x, y in zip(jax.tree.leaves(vg), jax.tree.leaves(vr)):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
 
 
 def test_split_critic_pass_needs_the_fused_update_and_no_merged_target():
