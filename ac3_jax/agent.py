@@ -243,7 +243,7 @@ class Agent:
            scores π(s) (actor's Q term: gradients reach π(s) only).
         With ``cfg.target_in_joint_pass`` step 2 is copy 2 of step 3's pass (the target twins,
         gradient stopped), so the target costs no chained GRU forward of its own. With
-        ``cfg.split_critic_pass`` step 3's copies are two passes: steps 2 and the TD pass as one
+        ``cfg.split_critic_pass`` step 3's copies are two passes: step 2 and the TD pass as one
         function (side stream 1 under ``cfg.side_streams``), the Q pass on the main stream."""
         if self.shared_encoder:
             return self._fused_grads_shared(state, batch, key, actor_batch, lambda_q)
