@@ -147,27 +147,39 @@ def test_shared_encoder_gradients_equal_their_definition(own_actor_batch):
         assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
 
 
+def _fused_grads_match(option, encoder_sharing, own_actor_batch, batch_seed, key_seed, metric_keys):
+    """Assert that the fused update's gradients and metrics (``metric_keys``; None: all) with the
+    agent options ``option`` equal the default joint pass's, on a target critic unlike the online
+    one (so reading the wrong parameters shows). Returns what the caller checks further:
+    (common agent kwargs, the optioned agent, state, batch, actor batch, key, its fused_grads)."""
+    kw = dict(encoder_sharing=encoder_sharing, actor_batch="success" if own_actor_batch else "shared")
+    base, other = _agent(**kw), _agent(**option, **kw)
+    batch = _batch(jax.random.PRNGKey(batch_seed))
+    ab = (_batch(jax.random.PRNGKey(batch_seed + 1)).replace(success=jnp.ones((N,), bool))
+          if own_actor_batch else None)
+    state = base.init(jax.random.PRNGKey(1), batch.obs)
+    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.8 + 0.01, state.critic))
+    key = jax.random.PRNGKey(key_seed)
+    ref = jax.jit(base.fused_grads)(state, batch, key, ab)
+    got = jax.jit(other.fused_grads)(state, batch, key, ab)
+    for x, y in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(ref[:2])):
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+    assert set(got[2]) == set(ref[2])
+    for k in ref[2] if metric_keys is None else metric_keys:
+        np.testing.assert_allclose(got[2][k], ref[2][k], rtol=1e-5, atol=1e-6)
+    return kw, other, state, batch, ab, key, got
+
+
 @pytest.mark.parametrize("encoder_sharing", ["separate", "critic"])
 @pytest.mark.parametrize("own_actor_batch", [False, True])
 def test_target_in_joint_pass_gives_the_same_gradients(encoder_sharing, own_actor_batch):
     """agent.target_in_joint_pass: the target twins as copy 2 of the joint critic pass give the
     fused update's gradients and metrics (same y, same smoothing noise), with the target's own
     forward pass gone from the program."""
-    kw = dict(encoder_sharing=encoder_sharing, actor_batch="success" if own_actor_batch else "shared")
-    base, merged = _agent(**kw), _agent(target_in_joint_pass=True, **kw)
-    batch = _batch(jax.random.PRNGKey(11))
-    ab = _batch(jax.random.PRNGKey(12)).replace(success=jnp.ones((N,), bool)) if own_actor_batch else None
-    state = base.init(jax.random.PRNGKey(1), batch.obs)
-    # a target unlike the online critic, so reading the wrong parameters in copy 2 shows
-    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.8 + 0.01, state.critic))
-    key = jax.random.PRNGKey(3)
-    ref = jax.jit(base.fused_grads)(state, batch, key, ab)
-    got = jax.jit(merged.fused_grads)(state, batch, key, ab)
-    for x, y in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(ref[:2])):
-        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
-    assert set(got[2]) == set(ref[2])
-    for k in ("critic/loss", "critic/target_q_mean", "critic/target_q_max", "actor/q_pi", "actor/loss"):
-        np.testing.assert_allclose(got[2][k], ref[2][k], rtol=1e-5, atol=1e-6)
+    kw, merged, state, batch, ab, key, got = _fused_grads_match(
+        dict(target_in_joint_pass=True), encoder_sharing, own_actor_batch, 11, 3,
+        ("critic/loss", "critic/target_q_mean", "critic/target_q_max", "actor/q_pi", "actor/loss"))
+    base = _agent(**kw)
     # another key changes the smoothing noise and so y: the merged path uses the key
     other = jax.jit(merged.fused_grads)(state, batch, jax.random.PRNGKey(4), ab)[2]["critic/target_q_mean"]
     assert float(other) != float(got[2]["critic/target_q_mean"])
@@ -520,20 +532,9 @@ def test_split_critic_pass_gives_the_joint_pass_gradients(encoder_sharing, own_a
     on side streams (marking forced on: the CUDA lowering carries both annotations); with
     λ_Q = 0 the Q pass is gone."""
     from ac3_jax import streams
-    kw = dict(encoder_sharing=encoder_sharing, actor_batch="success" if own_actor_batch else "shared")
-    base, split = _agent(**kw), _agent(split_critic_pass=True, **kw)
-    batch = _batch(jax.random.PRNGKey(31))
-    ab = _batch(jax.random.PRNGKey(32)).replace(success=jnp.ones((N,), bool)) if own_actor_batch else None
-    state = base.init(jax.random.PRNGKey(1), batch.obs)
-    state = state.replace(critic_target=jax.tree.map(lambda p: p * 0.8 + 0.01, state.critic))
-    key = jax.random.PRNGKey(7)
-    ref = jax.jit(base.fused_grads)(state, batch, key, ab)
-    got = jax.jit(split.fused_grads)(state, batch, key, ab)
-    for x, y in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(ref[:2])):
-        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
-    assert set(got[2]) == set(ref[2])
-    for k in ref[2]:
-        np.testing.assert_allclose(got[2][k], ref[2][k], rtol=1e-5, atol=1e-6)
+    kw, split, state, batch, ab, key, _ = _fused_grads_match(
+        dict(split_critic_pass=True), encoder_sharing, own_actor_batch, 31, 7, None)
+    base = _agent(**kw)
 
     # y is computed once per update: one target-critic application in the traced program
     calls = []
