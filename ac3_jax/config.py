@@ -129,6 +129,14 @@ class AgentConfig:
     """BC loss per sample: the squared norm ‖π(s) − A‖² over the chunk's C·A entries ('sum', the
     paper's equation) or their mean ('mean', which weakens BC against λ_Q·Q by a factor C·A;
     see experiments/NOTES.md)."""
+    bc_past_end: Literal["pad", "mask"] = "pad"
+    """The BC term's chunk steps past the episode's end, where the target chunk repeats the
+    last action. 'pad' (the paper's padding): they count, so a window that ends inside the
+    chunk teaches "hold the last command". 'mask' (beyond the paper): only the in-episode steps
+    count, each entry with the same weight as in a full chunk (the squared errors summed, or
+    divided by C·A for bc_reduction='mean'). Motivated by reach, where the demos end the step
+    both wrists cross the success line and most failures stall a few cm outside it
+    (experiments/NOTES.md, reach misses). The critic's chunk input is unchanged."""
     max_grad_norm: float = 0.0
     """Global-norm gradient clipping; 0 disables (the paper clips nothing)."""
     actor_batch: Literal["shared", "success"] = "shared"
@@ -353,6 +361,7 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(cfg.eval_ascent_steps == 0 or cfg.method == "ac3",
          f"eval_ascent_steps={cfg.eval_ascent_steps} needs method='ac3' (method={cfg.method!r} has no critic)")
     need(a.bc_reduction in ("mean", "sum"), f"agent.bc_reduction={a.bc_reduction!r}; allowed: 'mean', 'sum'")
+    need(a.bc_past_end in ("pad", "mask"), f"agent.bc_past_end={a.bc_past_end!r}; allowed: 'pad', 'mask'")
     need(r.shaping in ("none", "constant", "linear"), f"reward.shaping={r.shaping!r}; allowed: 'none', 'constant', 'linear'")
     for name in ("anchor_interval", "goal_resamples", "goal_epochs", "goal_batch", "negs_per_pos"):
         v = getattr(r, name)

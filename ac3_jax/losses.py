@@ -114,9 +114,14 @@ def distill_target(q_fn: Callable, pred: jax.Array, cfg: AgentConfig) -> jax.Arr
     return ascend(q_fn, pred, cfg.distill_ascent_steps, cfg.distill_ascent_eta)
 
 
-def _chunk_sq(x: jax.Array, cfg: AgentConfig) -> jax.Array:
-    """Per-sample squared norm over the chunk [N, C, A] → [N], reduced as cfg.bc_reduction."""
-    return (x**2).sum((1, 2)) if cfg.bc_reduction == "sum" else (x**2).mean((1, 2))
+def _chunk_sq(x: jax.Array, cfg: AgentConfig, steps: jax.Array | None = None) -> jax.Array:
+    """Per-sample squared norm over the chunk [N, C, A] → [N], reduced as cfg.bc_reduction.
+    ``steps`` (bool [N, C]): only those chunk steps count; 'mean' still divides by C·A, so each
+    counted entry weighs what it weighs in a full chunk."""
+    sq = x**2
+    if steps is not None:
+        sq = jnp.where(steps[:, :, None], sq, 0.0)
+    return sq.sum((1, 2)) if cfg.bc_reduction == "sum" else sq.mean((1, 2))
 
 
 def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentConfig,
@@ -128,7 +133,7 @@ def actor_objective(pred: jax.Array, q_pi: jax.Array | None, batch, cfg: AgentCo
     term's mean runs over every valid sample instead (m → valid). ``target`` (the ascent
     distillation's sg(ascend^K(π(s))), ``distill_target``): adds λ_A·(1/B_m)Σ m‖π(s) − target‖²
     over the Q term's mask."""
-    bc = _chunk_sq(pred - batch.actions, cfg)
+    bc = _chunk_sq(pred - batch.actions, cfg, batch.chunk_valid if cfg.bc_past_end == "mask" else None)
     mask = actor_mask(batch, cfg)
     bc_loss, count = _masked_mean(bc, mask)
     loss = cfg.lambda_bc * bc_loss

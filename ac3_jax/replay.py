@@ -121,6 +121,8 @@ class Batch:
 
     obs: dict of [N, ...] or [N, F, ...] for frame-stacked keys (frames t-F+1..t, oldest first)
     actions: f32[N, C, A] executed chunk a_t..a_{t+C-1}, padded with the episode's last action
+    chunk_valid: bool[N, C] True for the chunk steps inside the episode (j <= the offset of its
+      last action row), False for the padding (``agent.bc_past_end = 'mask'`` reads it)
     rewards, intrinsic: f32[N, n_max] rows t..t+n_max-1; 0 where mask is 0
     terminated: bool[N, n_max] False where mask is 0
     mask: f32[N, n_max] 1 for window steps k <= k_end (first k with terminated|truncated, else
@@ -136,6 +138,7 @@ class Batch:
 
     obs: Obs
     actions: jax.Array
+    chunk_valid: jax.Array
     rewards: jax.Array
     intrinsic: jax.Array
     terminated: jax.Array
@@ -473,6 +476,7 @@ def _gather(
     # chunk: a_{t+min(j, j_end)}; j_end = first done offset (the episode's last action row)
     j = jnp.minimum(jnp.arange(C)[None, :], first[:, None])
     actions = storage.action[jnp.mod(t[:, None] + j, T), bcol]
+    chunk_valid = jnp.arange(C)[None, :] <= first[:, None]
 
     # n-step window over L static steps, masked to k < n and to the episode end
     k = jnp.arange(L)[None, :]
@@ -493,6 +497,7 @@ def _gather(
     return Batch(
         obs=_gather_obs(storage, t, b, step, fs),
         actions=actions,
+        chunk_valid=chunk_valid,
         rewards=rewards,
         intrinsic=intrinsic,
         terminated=terminated,

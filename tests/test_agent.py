@@ -24,6 +24,8 @@ def _batch(key) -> Batch:
     return Batch(
         obs=obs(ks[0]),
         actions=jax.random.uniform(ks[1], (N, C, A), minval=-1, maxval=1),
+        # rows 0 and 2 (successful) and 4 end inside their chunk: padded from step 2, 3, 1
+        chunk_valid=jnp.ones((N, C), bool).at[0, 2:].set(False).at[2, 3:].set(False).at[4, 1:].set(False),
         rewards=jax.random.uniform(ks[2], (N, n)),
         intrinsic=jnp.zeros((N, n)),
         terminated=term,
@@ -419,6 +421,50 @@ def test_actor_objective_masks_match_numpy(q_on_all):
         ref = jax.jit(jax.grad(lambda p: agent._actor_loss(p, state.critic, batch)[0]))(state.actor)
         for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(ref)):
             np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("past_end,reduction", [("pad", "sum"), ("mask", "sum"), ("mask", "mean")])
+def test_bc_past_end_masks_the_padded_chunk_steps(past_end, reduction):
+    """agent.bc_past_end='mask': the BC term counts only the chunk steps inside the episode
+    (Batch.chunk_valid), each entry weighted as in a full chunk ('mean' divides by C·A); 'pad'
+    (the paper) counts every step. Against a NumPy loop; BC (no critic) and the fused AC3
+    gradient follow the same objective."""
+    agent = _agent(bc_past_end=past_end, bc_reduction=reduction)
+    cfg = agent.cfg
+    batch = _batch(jax.random.PRNGKey(3))
+    pred = jax.random.uniform(jax.random.PRNGKey(4), (N, C, A), minval=-1, maxval=1)
+    loss, m = losses.actor_objective(pred, None, batch, cfg, cfg.lambda_q)
+    valid, succ = np.asarray(batch.valid), np.asarray(batch.success)
+    steps = np.asarray(batch.chunk_valid)
+    d = np.asarray(pred, np.float64) - np.asarray(batch.actions, np.float64)
+    per = []
+    for i in range(N):
+        if not (valid[i] and succ[i]):
+            continue
+        s = 0.0
+        for j in range(C):
+            if past_end == "pad" or steps[i, j]:
+                s += sum(d[i, j, a] ** 2 for a in range(A))
+        per.append(s / (C * A) if reduction == "mean" else s)
+    bc = sum(per) / len(per)
+    np.testing.assert_allclose(float(m["actor/bc_loss"]), bc, rtol=1e-5)
+    np.testing.assert_allclose(float(loss), cfg.lambda_bc * bc, rtol=1e-5)
+    assert not steps[[0, 2]].all()  # the successful rows do have padding to drop
+    if past_end == "mask" and reduction == "sum":
+        full = losses.actor_objective(pred, None, batch.replace(chunk_valid=jnp.ones((N, C), bool)),
+                                      cfg, cfg.lambda_q)[0]
+        assert float(full) > float(loss)  # the padded steps were dropped, not reweighted
+        state = agent.init(jax.random.PRNGKey(1), batch.obs)
+        _, g_a, _ = jax.jit(agent.fused_grads)(state, batch, jax.random.PRNGKey(2))
+        ref = jax.jit(jax.grad(lambda p: agent._actor_loss(p, state.critic, batch)[0]))(state.actor)
+        for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6)
+
+
+def test_bc_past_end_is_validated():
+    from ac3_jax.config import TrainConfig, validate
+    with pytest.raises(ValueError, match="agent.bc_past_end='drop'; allowed: 'pad', 'mask'"):
+        validate(TrainConfig(agent=AgentConfig(bc_past_end="drop")))
 
 
 def test_q_on_all_needs_the_shared_actor_batch():

@@ -135,9 +135,10 @@ def ref_sample(hist, ptr, cap, t, b, success_of, fs=FS, C=C, n=NSTEP):
                 out[k] = np.stack([h[tt - min(kk, st, tt - lo)]["obs"][k] for kk in range(F - 1, -1, -1)])
         return out
 
-    actions = []
+    actions, chunk_valid = [], []
     j_end = None
     for j in range(C):
+        chunk_valid.append(j_end is None)  # this step is inside the episode
         if j_end is None:
             actions.append(h[t + j]["action"])
             if done(t + j):
@@ -157,7 +158,8 @@ def ref_sample(hist, ptr, cap, t, b, success_of, fs=FS, C=C, n=NSTEP):
     n_eff = n if k_end is None else k_end + 1
     assert t + n_eff <= ptr - 1
     return dict(
-        obs=frames(t), actions=np.stack(actions), rewards=rewards, intrinsic=intr,
+        obs=frames(t), actions=np.stack(actions), chunk_valid=np.array(chunk_valid),
+        rewards=rewards, intrinsic=intr,
         terminated=term, mask=mask, next_obs=frames(t + n_eff), n_eff=n_eff,
         bootstrap=not term.any(), success=success_of(h[t]["episode"]), step=h[t]["step"],
     )
@@ -171,6 +173,7 @@ def check_batch(batch: replay.Batch, refs: list[dict], rows: slice | np.ndarray 
             np.testing.assert_array_equal(bt.obs[k][i], r["obs"][k], err_msg=f"obs {k} {i}")
             np.testing.assert_array_equal(bt.next_obs[k][i], r["next_obs"][k], err_msg=f"next {k}")
         np.testing.assert_allclose(bt.actions[i], r["actions"], rtol=0, atol=0)
+        np.testing.assert_array_equal(bt.chunk_valid[i], r["chunk_valid"], err_msg=f"chunk_valid {i}")
         np.testing.assert_allclose(bt.rewards[i], r["rewards"], atol=1e-6)
         np.testing.assert_allclose(bt.intrinsic[i], r["intrinsic"], atol=1e-6)
         np.testing.assert_array_equal(bt.terminated[i], r["terminated"])
@@ -285,6 +288,9 @@ def test_window_ends_and_frame_stack_start(stream):
     batch = jax.tree.map(np.asarray, sample_j(st, jax.random.key(1), None))
     # both kinds of in-window ends occur
     ended = batch.n_eff < NSTEP
+    # and chunks padded past an episode end (chunk_valid False from some step on, never back)
+    assert np.any(~batch.chunk_valid) and np.all(batch.chunk_valid[:, 0])
+    assert np.all(batch.chunk_valid[:, 1:] <= batch.chunk_valid[:, :-1])
     assert np.any(ended & ~batch.bootstrap) and np.any(ended & batch.bootstrap)
     assert np.all(batch.bootstrap == ~batch.terminated.any(1))
     # at an episode start, every stacked frame is the first frame

@@ -63,6 +63,7 @@ def synthetic_batch(key, n: int, chunk: int, nstep: int, action_size: int, obs_d
     obs = lambda k: synthetic_obs(k, n, obs_dims, pixels)
     return Batch(
         obs=obs(ks[0]), actions=jax.random.uniform(ks[1], (n, chunk, action_size), minval=-1, maxval=1),
+        chunk_valid=jnp.ones((n, chunk), bool),
         rewards=jax.random.uniform(ks[2], (n, nstep)), intrinsic=jnp.zeros((n, nstep)),
         terminated=jnp.zeros((n, nstep), bool), mask=jnp.ones((n, nstep)), next_obs=obs(ks[3]),
         n_eff=jnp.full((n,), nstep, jnp.int32), bootstrap=jnp.ones((n,), bool),
