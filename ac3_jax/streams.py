@@ -23,9 +23,9 @@ import jax
 from jax._src import core  # MemorySpace: compute_on2 asks where each output lives
 from jax.experimental import compute_on as _compute_on
 
-# jax < 0.7 (the GPU image's) has no compute_on2, only the ``compute_on`` context manager
-# around a jitted call; imported lazily so the module loads on either.
-_compute_on2 = getattr(_compute_on, "compute_on2", None)
+# jax 0.10 calls the function form compute_on2; later jax (0.11.2 on the GPU image) renamed it
+# compute_on, with the same keyword-only compute_type and out_memory_spaces.
+_compute_on2 = getattr(_compute_on, "compute_on2", None) or _compute_on.compute_on
 
 XLA_FLAG = "--xla_gpu_experimental_stream_annotation=true"
 
@@ -37,9 +37,6 @@ def on_stream(fn: Callable, stream: int) -> Callable:
         raise ValueError(f"stream={stream}; allowed: an integer >= 1 (0 is the main stream)")
 
     def wrapped(*args):
-        if _compute_on2 is None:
-            with _compute_on.compute_on(f"gpu_stream:{stream}"):
-                return jax.jit(fn)(*args)
         out = jax.eval_shape(fn, *args)
         spaces = jax.tree.map(lambda _: core.MemorySpace.Device, out)
         return _compute_on2(fn, compute_type=f"gpu_stream:{stream}", out_memory_spaces=spaces)(*args)
