@@ -30,11 +30,57 @@ _compute_on2 = getattr(_compute_on, "compute_on2", None) or _compute_on.compute_
 XLA_FLAG = "--xla_gpu_experimental_stream_annotation=true"
 
 
-def on_stream(fn: Callable, stream: int) -> Callable:
+def inline_jits(fn: Callable) -> Callable:
+    """``fn`` with every jit it calls at its top level (``jnp.where``, optax's helpers, ...)
+    traced inline instead of as a nested call; same outputs. On the H100 (jax 0.11.2) a nested
+    jit inside an annotated region became its own annotated ``call-start`` that XLA's stream
+    assignment could not place ("No ExecutionStreamId found ... only reachable through embedded
+    calls"; experiments/results/update_rate_2026-12-21/)."""
+
+    def inlined(*args):
+        closed = jax.make_jaxpr(fn)(*args)
+        out_tree = jax.tree.structure(jax.eval_shape(fn, *args))
+        outs = _eval_inlined(closed.jaxpr, closed.consts, jax.tree.leaves(args))
+        return jax.tree.unflatten(out_tree, outs)
+
+    return inlined
+
+
+def _eval_inlined(jaxpr, consts, args):
+    env = {}
+
+    def read(v):
+        return v.val if isinstance(v, core.Literal) else env[v]
+
+    for v, x in zip(jaxpr.constvars, consts):
+        env[v] = x
+    for v, x in zip(jaxpr.invars, args):
+        env[v] = x
+    for eqn in jaxpr.eqns:
+        ins = [read(v) for v in eqn.invars]
+        if eqn.primitive.name in ("pjit", "jit"):
+            sub = eqn.params["jaxpr"]
+            outs = _eval_inlined(sub.jaxpr, sub.consts, ins)
+        else:
+            params = eqn.primitive.get_bind_params(eqn.params)  # jax < 0.5: (subfuns, params)
+            subfuns, params = params if isinstance(params, tuple) else ((), params)
+            with eqn.ctx.manager:
+                outs = eqn.primitive.bind(*subfuns, *ins, **params)
+            if not eqn.primitive.multiple_results:
+                outs = [outs]
+        for v, x in zip(eqn.outvars, outs):
+            env[v] = x
+    return [read(v) for v in jaxpr.outvars]
+
+
+def on_stream(fn: Callable, stream: int, inline: bool = True) -> Callable:
     """``fn`` (arrays in, a pytree of arrays out) annotated to run on GPU stream ``stream``
-    (>= 1; 0 is the main stream). Differentiable and vmappable (compute_on2's rules)."""
+    (>= 1; 0 is the main stream). Differentiable and vmappable (compute_on2's rules).
+    ``inline``: trace the jits ``fn`` calls inline first (``inline_jits``)."""
     if stream < 1:
         raise ValueError(f"stream={stream}; allowed: an integer >= 1 (0 is the main stream)")
+    if inline:
+        fn = inline_jits(fn)
 
     def wrapped(*args):
         out = jax.eval_shape(fn, *args)

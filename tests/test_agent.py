@@ -649,3 +649,30 @@ def test_ensure_xla_flag_adds_the_stream_flag_once(monkeypatch):
     assert not streams.ensure_xla_flag_if_asked(["--preset", "paper"]) and os.environ["XLA_FLAGS"] == ""
     assert streams.ensure_xla_flag_if_asked(["--set", "agent.side_streams=true"])
     assert os.environ["XLA_FLAGS"] == streams.XLA_FLAG
+
+
+def test_inline_jits_traces_nested_jits_inline_with_the_same_values_and_grads():
+    from ac3_jax import streams
+
+    @jax.jit
+    def helper(x):
+        return jnp.sin(x) * 2.0
+
+    def fn(p, x):
+        h = jnp.where(x > 0, helper(x @ p["w"]), -x)  # jnp.where is itself a jit
+        return {"y": jnp.tanh(h).sum(axis=-1), "n": jnp.int32(3) + jnp.int32(x.shape[0])}
+
+    def nested(jaxpr):
+        return [e for e in jaxpr.eqns if e.primitive.name in ("pjit", "jit")]
+
+    p = {"w": jax.random.normal(jax.random.PRNGKey(0), (5, 5))}
+    x = jax.random.normal(jax.random.PRNGKey(1), (4, 5))
+    assert nested(jax.make_jaxpr(fn)(p, x).jaxpr)  # the reference does nest jits
+    assert not nested(jax.make_jaxpr(streams.inline_jits(fn))(p, x).jaxpr)
+    got, ref = streams.inline_jits(fn)(p, x), fn(p, x)
+    assert jax.tree.structure(got) == jax.tree.structure(ref)
+    np.testing.assert_allclose(got["y"], ref["y"], rtol=1e-6)
+    assert got["n"].dtype == jnp.int32 and int(got["n"]) == 7
+    g_got = jax.grad(lambda q: streams.inline_jits(fn)(q, x)["y"].sum())(p)
+    g_ref = jax.grad(lambda q: fn(q, x)["y"].sum())(p)
+    np.testing.assert_allclose(g_got["w"], g_ref["w"], rtol=1e-5, atol=1e-7)

@@ -11,6 +11,8 @@ one device call says which construct the compiler refuses:
   grad       jax.grad through a region inside scan
   two        two regions on streams 1 and 2 inside scan
   nested_jit a region whose function calls a jitted helper, inside scan
+Each case runs twice: as ``on_stream`` marks regions (nested jits traced inline, ``*_inl``)
+and with ``inline=False`` (the code that failed on 2026-12-21).
 Usage (GPU): XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true \
     python experiments/bench/stream_probe.py [--out F.json]
 """
@@ -56,15 +58,17 @@ def in_scan(body):
     return run
 
 
-def cases():
-    s1 = lambda g: streams.on_stream(g, 1)  # noqa: E731
+def cases(inline: bool):
+    s1 = lambda g: streams.on_stream(g, 1, inline=inline)  # noqa: E731
+    s2 = lambda g: streams.on_stream(g, 2, inline=inline)  # noqa: E731
+    sfx = "_inl" if inline else ""
     return {
-        "top": lambda x: s1(f)(x) + x,
-        "scan": in_scan(lambda c: s1(f)(c) + c),
-        "where": in_scan(lambda c: s1(f_where)(c) + c),
-        "grad": in_scan(lambda c: c - 0.01 * jax.grad(lambda y: s1(f)(y).sum())(c)),
-        "two": in_scan(lambda c: s1(f)(c) + streams.on_stream(f_where, 2)(c)),
-        "nested_jit": in_scan(lambda c: s1(f_nested)(c) + c),
+        "top" + sfx: lambda x: s1(f)(x) + x,
+        "scan" + sfx: in_scan(lambda c: s1(f)(c) + c),
+        "where" + sfx: in_scan(lambda c: s1(f_where)(c) + c),
+        "grad" + sfx: in_scan(lambda c: c - 0.01 * jax.grad(lambda y: s1(f_where)(y).sum())(c)),
+        "two" + sfx: in_scan(lambda c: s1(f)(c) + s2(f_where)(c)),
+        "nested_jit" + sfx: in_scan(lambda c: s1(f_nested)(c) + c),
     }
 
 
@@ -75,7 +79,7 @@ def main():
     x = jnp.ones((64, 64), jnp.float32) * 0.01
     res = {"jax": jax.__version__, "backend": jax.default_backend(),
            "device": str(jax.devices()[0].device_kind), "xla_flags": os.environ.get("XLA_FLAGS", "")}
-    for name, fn in cases().items():
+    for name, fn in {**cases(True), **cases(False)}.items():
         try:
             y = jax.jit(fn)(x)
             res[name] = f"ok {float(jnp.abs(y).sum()):.4f}"
