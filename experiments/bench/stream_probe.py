@@ -11,6 +11,7 @@ one device call says which construct the compiler refuses:
   grad       jax.grad through a region inside scan
   two        two regions on streams 1 and 2 inside scan
   nested_jit a region whose function calls a jitted helper, inside scan
+  inner_scan a region holding a scan whose body calls jnp.where (the GRU's shape), inside scan
 Each case runs twice: as ``on_stream`` marks regions (nested jits traced inline, ``*_inl``)
 and with ``inline=False`` (the code that failed on 2026-12-21).
 Usage (GPU): XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true \
@@ -50,6 +51,10 @@ def f_nested(x):
     return helper(f(x))
 
 
+def f_inner_scan(x):  # a region holding its own scan whose body calls jnp.where (a jit)
+    return jax.lax.scan(lambda c, _: (f_where(c), None), x, None, length=3)[0]
+
+
 def in_scan(body):
     def run(x):
         def step(c, _):
@@ -69,6 +74,7 @@ def cases(inline: bool):
         "grad" + sfx: in_scan(lambda c: c - 0.01 * jax.grad(lambda y: s1(f_where)(y).sum())(c)),
         "two" + sfx: in_scan(lambda c: s1(f)(c) + s2(f_where)(c)),
         "nested_jit" + sfx: in_scan(lambda c: s1(f_nested)(c) + c),
+        "inner_scan" + sfx: in_scan(lambda c: s1(f_inner_scan)(c) + c),
     }
 
 
