@@ -117,3 +117,19 @@ def test_launches_by_scope_groups_by_op_name():
         'metadata={op_name="jit(run)/while/body/jvp(ChunkActor)/gru/dot_general"}')
     got = launches_by_scope(text, depth=2)
     assert got == {"jvp(ChunkActor)/gru": 2, "?": 1}
+
+
+def test_call_start_counts_what_it_runs_as_side_launches():
+    """The H100's form of a stream-annotated call (jax 0.11.2): call-start(...), to_apply=%c
+    and call-done. They launch nothing themselves; %c's launches count, as side launches, the
+    same as for the async-start form above."""
+    text = STREAMS.replace(
+        "%as = ((f32[4]{0}), f32[4]{0}) async-start(%f), calls=%side",
+        '%as = ((f32[4]{0}), f32[4]{0}) call-start(%f), to_apply=%side, '
+        'frontend_attributes={_xla_stream_annotation="2",inlineable="false"}').replace(
+        "%ad = f32[4]{0} async-done(%as)", "%ad = f32[4]{0} call-done(%as)")
+    assert "call-start" in text and "async-start" not in text
+    s = kernel_stats(text)
+    assert s["while_bodies"] == [{"name": "body", "launches": 5, "side_launches": 2, "condition_launches": 1}]
+    # the opcode mix stays the raw count of the body's own instructions, wrappers included
+    assert s["largest_body_opcodes"] == {"fusion": 2, "call": 1, "call-start": 1, "call-done": 1}

@@ -8,9 +8,9 @@ average cost of a kernel, which tells a latency-bound update (many kernels of a 
 FLOP-bound one.
 
 Fused computations (``%fused_*``) and the small reducer regions that other instructions apply
-are not counted on their own: they run inside the instruction that calls them. A ``call`` or an
-``async-start`` (what ``agent.side_streams``' stream annotations become) launches nothing
-itself; the launches of the computation it runs count where it stands, and a body's
+are not counted on their own: they run inside the instruction that calls them. A ``call``, an
+``async-start`` or a ``call-start`` (what ``agent.side_streams``' stream annotations become)
+launches nothing itself; the launches of the computation it runs count where it stands, and a body's
 ``side_launches`` says how many of its launches sit behind an ``async-start`` (another stream).
 """
 
@@ -28,9 +28,13 @@ _INSTR = re.compile(r"^\s+(ROOT\s+)?%[\w.\-]+\s*=\s*(.*)$")
 _OPCODE = re.compile(r"([a-z][a-z0-9\-]*)\(")
 _BODY = re.compile(r"body=%([\w.\-]+)")
 _COND = re.compile(r"condition=%([\w.\-]+)")
-_CALLEE = {"call": re.compile(r"to_apply=%([\w.\-]+)"), "async-start": re.compile(r"calls=%([\w.\-]+)")}
-# Wrappers: a call runs its computation inline, async-start/-done bracket one on another stream.
-WRAPPERS = frozenset({"call", "async-start", "async-update", "async-done"})
+_CALLEE = {"call": re.compile(r"to_apply=%([\w.\-]+)"), "async-start": re.compile(r"calls=%([\w.\-]+)"),
+           "call-start": re.compile(r"to_apply=%([\w.\-]+)")}
+# Wrappers: a call runs its computation inline, async-start/-done bracket one on another stream;
+# so do call-start/-done, the form stream-annotated calls took on the H100 (jax 0.11.2, XLA of
+# 2026-12): ``call-start(...), to_apply=%c, frontend_attributes={_xla_stream_annotation="2"}``.
+WRAPPERS = frozenset({"call", "async-start", "async-update", "async-done", "call-start", "call-done"})
+SIDE = frozenset({"async-start", "call-start"})  # what they run is on another stream
 
 
 def _opcode(rhs: str) -> str | None:
@@ -106,7 +110,7 @@ def _total(p: dict, name: str, side: bool = False) -> int:
     async-starts run (HLO has no recursion); ``side``: only those behind an async-start."""
     own = 0 if side else _launches(p["computations"].get(name, Counter()))
     for op, callee in p["calls"].get(name, ()):
-        own += _total(p, callee, side and op != "async-start")
+        own += _total(p, callee, side and op not in SIDE)
     return own
 
 
