@@ -236,6 +236,9 @@ class TrainConfig:
     execution: Literal["ensemble", "open_loop"] = "ensemble"
     """Temporal ensembling (ACT) every step, or each chunk executed open-loop for C steps."""
     ensemble_weight: float = 0.01
+    open_loop_steps: int = 0
+    """With ``execution = open_loop``: actions executed from each chunk before the next is adopted,
+    1..C; 0 = C, the paper's Algorithm 1. Beyond the paper (a receding-horizon head of the chunk)."""
     action_norm: Literal["demo_minmax", "env"] = "demo_minmax"
     """The agent's action space: "demo_minmax" maps each dimension's demo [min, max] (widened by
     action_norm_margin) to [-1, 1] (``agent.ActionNorm``); "env": the env's own [-1, 1]."""
@@ -388,6 +391,11 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(cfg.action_norm in ("demo_minmax", "env"), f"action_norm={cfg.action_norm!r}; allowed: 'demo_minmax', 'env'")
     need(cfg.action_norm_margin >= 0, f"action_norm_margin={cfg.action_norm_margin} must be >= 0")
     need(cfg.ensemble_weight >= 0, f"ensemble_weight={cfg.ensemble_weight} must be >= 0")
+    need(isinstance(cfg.open_loop_steps, int) and 0 <= cfg.open_loop_steps <= cfg.agent.chunk_len,
+         f"open_loop_steps={cfg.open_loop_steps!r}; allowed: an integer in 0..agent.chunk_len="
+         f"{cfg.agent.chunk_len} (0: the whole chunk)")
+    need(cfg.open_loop_steps == 0 or cfg.execution == "open_loop",
+         f"open_loop_steps={cfg.open_loop_steps} needs execution='open_loop' (got {cfg.execution!r})")
     need(cfg.demo_fraction <= 1.0, f"demo_fraction={cfg.demo_fraction} must be <= 1 (< 0 for uniform)")
     need(cfg.actor_demo_fraction <= 1.0,
          f"actor_demo_fraction={cfg.actor_demo_fraction} must be <= 1 (< 0: the critic's rule)")

@@ -12,7 +12,9 @@ its element j, j < C), weights ``w_i = exp(-weight * i)`` with ``i = 0`` for the
 (as ACT's ``exp_weights``; oldest weighted most for weight > 0).
 
 ``open_loop``: a chunk is adopted when none is in progress or its C actions were executed, and is
-then executed action by action (Algorithm 1); chunks given in between are ignored.
+then executed action by action (Algorithm 1); chunks given in between are ignored. ``steps`` =
+k in 1..C (0: C) adopts a new chunk after k actions instead, executing only each chunk's head
+(``TrainConfig.open_loop_steps``, beyond the paper).
 :func:`needs_new_chunk` says which envs will adopt on the next call.
 """
 
@@ -71,9 +73,17 @@ def reset(state: EnsembleState, mask: jax.Array) -> EnsembleState:
     )
 
 
-def needs_new_chunk(state: EnsembleState) -> jax.Array:
-    """bool[B]: open-loop envs that adopt the chunk given to the next ``act`` call."""
-    return jnp.logical_or(~state.ol_active, state.ol_step >= state.chunk_len)
+def _steps(state: EnsembleState, steps: int) -> int:
+    C = state.chunk_len
+    if not (isinstance(steps, int) and 0 <= steps <= C):
+        raise ValueError(f"open_loop_steps={steps!r}; allowed: an integer in 0..{C} (0: the chunk length)")
+    return steps or C
+
+
+def needs_new_chunk(state: EnsembleState, steps: int = 0) -> jax.Array:
+    """bool[B]: open-loop envs that adopt the chunk given to the next ``act`` call (after
+    ``steps`` actions of the current one; 0: all C)."""
+    return jnp.logical_or(~state.ol_active, state.ol_step >= _steps(state, steps))
 
 
 def act(
@@ -81,14 +91,16 @@ def act(
     chunk: jax.Array,
     mode: str = "ensemble",
     weight: float | jax.Array = 0.01,
+    steps: int = 0,
 ) -> tuple[EnsembleState, jax.Array]:
-    """Push ``chunk`` (f32[B, C, A]) and return (state, action f32[B, A]). ``mode`` is static."""
+    """Push ``chunk`` (f32[B, C, A]) and return (state, action f32[B, A]). ``mode`` and
+    ``steps`` (open loop: actions executed per chunk, 0 = C) are static."""
     if mode not in MODES:
         raise ValueError(f"ensemble mode must be one of {MODES}, got {mode!r}")
     chunk = jnp.asarray(chunk, jnp.float32)
     B, C, _ = chunk.shape
     if mode == "open_loop":
-        adopt = needs_new_chunk(state)
+        adopt = needs_new_chunk(state, steps)
         ol_chunk = jnp.where(adopt[:, None, None], chunk, state.ol_chunk)
         ol_step = jnp.where(adopt, 0, state.ol_step)
         action = jnp.take_along_axis(ol_chunk, ol_step[:, None, None], axis=1)[:, 0]

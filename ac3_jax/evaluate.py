@@ -22,14 +22,15 @@ from ac3_jax import ensemble, framestack
 
 def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_len: int,
                    frame_stack: int = 0, record: bool = False,
-                   ascent_steps: int = 0) -> Callable[..., dict]:
+                   ascent_steps: int = 0, open_loop_steps: int = 0) -> Callable[..., dict]:
     """``frame_stack`` > 0: pixel mode, the actor sees that many frames on the channel axis.
     ``record``: also return the env data of every step under "trajectory" ([T, N, ...]; for
     videos) and the first-episode mask under "finished_by" ([T, N]).
     ``ascent_steps`` > 0: each chunk is moved up min-Q by that many steps of
     ``agent.ascend_chunk`` before it is executed; the evaluator then takes the critic
     (``agent.critic_view(state)``) and the step η (traced: one program serves every η) as fifth
-    and sixth arguments, and its metrics are named ``eval_ascent/...`` instead of ``eval/...``."""
+    and sixth arguments, and its metrics are named ``eval_ascent/...`` instead of ``eval/...``.
+    ``open_loop_steps``: with open-loop execution, actions executed per chunk (0: C)."""
     n = benv.num_envs
     horizon = benv.env.max_episode_steps
     names = tuple(benv.env.progress_names)
@@ -65,7 +66,7 @@ def make_evaluator(benv, agent, execution: str, ensemble_weight: float, chunk_le
             if ascent:
                 chunk = agent.ascend_chunk(critic, obs, chunk, ascent_steps, eta)
             ens = ensemble.reset(ens, state.step == 0)
-            ens, action = ensemble.act(ens, chunk, execution, ensemble_weight)
+            ens, action = ensemble.act(ens, chunk, execution, ensemble_weight, open_loop_steps)
             out = (state.data, finished) if record else None  # the state this step acts from
             state, ep = benv.step(state, act_norm.to_env(action))
             first = jnp.logical_and(ep.done, ~finished)

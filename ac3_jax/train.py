@@ -141,11 +141,12 @@ class Trainer:
         eval_env = make_batch_env(cfg.eval_episodes)
         eval_args = (self.agent, cfg.execution, cfg.ensemble_weight, cfg.agent.chunk_len,
                      cfg.frame_stack if self.pixels else 0)
-        self.evaluator = make_evaluator(eval_env, *eval_args)
+        self.evaluator = make_evaluator(eval_env, *eval_args, open_loop_steps=cfg.open_loop_steps)
         self.eval_progress_names = tuple(eval_env.env.progress_names)
         # eval_ascent_steps > 0: the same episodes (same key) again with critic ascent per chunk
         self.ascent_evaluator = (
-            make_evaluator(eval_env, *eval_args, ascent_steps=cfg.eval_ascent_steps)
+            make_evaluator(eval_env, *eval_args, ascent_steps=cfg.eval_ascent_steps,
+                           open_loop_steps=cfg.open_loop_steps)
             if cfg.eval_ascent_steps > 0 else None
         )
         self._iteration = jax.jit(self._iteration_impl, donate_argnums=(0,))
@@ -241,7 +242,7 @@ class Trainer:
         chunk = self.agent.act(ts.agent.actor, self.policy_obs(nobs, frames), k_act, explore=True,
                                critic=self.agent.critic_view(ts.agent), updates=ts.agent.updates)
         ens = ensemble.reset(ts.ensemble, es.step == 0)
-        ens, action = ensemble.act(ens, chunk, cfg.execution, cfg.ensemble_weight)
+        ens, action = ensemble.act(ens, chunk, cfg.execution, cfg.ensemble_weight, cfg.open_loop_steps)
         if cfg.reward.shaping != "none":
             dist = targets.min_sq_distance(self.goal_apply(const.goal_params, nobs), const.goal_bank)
             intrinsic = targets.anchor_reward(
@@ -465,7 +466,7 @@ class Trainer:
             self._recorder = make_evaluator(
                 make_batch_env(cfg.video_episodes), self.agent, cfg.execution,
                 cfg.ensemble_weight, cfg.agent.chunk_len, cfg.frame_stack if self.pixels else 0,
-                record=True,
+                record=True, open_loop_steps=cfg.open_loop_steps,
             )
         return self._recorder(ts.agent.actor, const.obs_norm, key, const.act_norm)
 

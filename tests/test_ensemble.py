@@ -36,26 +36,27 @@ def act_reference(chunks, resets, k):
     return out
 
 
-def open_loop_reference(chunks, resets):
+def open_loop_reference(chunks, resets, steps=C):
+    """Adopt the given chunk at a reset or after ``steps`` of the current one's actions."""
     out = np.zeros((STEPS, B, A))
     for b in range(B):
         cur, i = None, 0
         for t in range(STEPS):
             if resets[t, b]:
                 cur = None
-            if cur is None or i >= C:
+            if cur is None or i >= steps:
                 cur, i = chunks[t, b], 0
             out[t, b] = cur[i]
             i += 1
     return out
 
 
-@functools.partial(jax.jit, static_argnames="mode")
-def run(chunks, resets, weight, mode):
+@functools.partial(jax.jit, static_argnames=("mode", "steps"))
+def run(chunks, resets, weight, mode, steps=0):
     def body(st, x):
         chunk, reset = x
         st = ensemble.reset(st, reset)
-        st, a = ensemble.act(st, chunk, mode, weight)
+        st, a = ensemble.act(st, chunk, mode, weight, steps)
         return st, a
 
     _, actions = jax.lax.scan(body, ensemble.init(B, C, A), (chunks, resets))
@@ -84,6 +85,25 @@ def test_open_loop():
     chunks, resets = stream(1)
     out = np.asarray(run(chunks, resets, 0.01, "open_loop"))
     np.testing.assert_allclose(out, open_loop_reference(chunks, resets))
+
+
+@pytest.mark.parametrize("steps", [1, 2, 3])
+def test_open_loop_steps_adopt_after_k_actions(steps):
+    """open_loop_steps = k: each chunk's first k actions, then the chunk given at that step."""
+    chunks, resets = stream(2)
+    out = np.asarray(run(chunks, resets, 0.01, "open_loop", steps))
+    np.testing.assert_allclose(out, open_loop_reference(chunks, resets, steps))
+    assert not np.allclose(out, open_loop_reference(chunks, resets, C))  # it changes something
+    # 0 is the whole chunk, the paper's Algorithm 1
+    np.testing.assert_allclose(np.asarray(run(chunks, resets, 0.01, "open_loop", 0)),
+                               np.asarray(run(chunks, resets, 0.01, "open_loop", C)))
+
+
+def test_open_loop_steps_out_of_range_are_refused():
+    st = ensemble.init(B, C, A)
+    for bad in (-1, C + 1, 2.0):
+        with pytest.raises(ValueError, match=rf"open_loop_steps={bad!r}; allowed: an integer in 0..{C}"):
+            ensemble.act(st, np.zeros((B, C, A), np.float32), "open_loop", 0.01, bad)
 
 
 def test_bad_mode_and_needs_new_chunk():

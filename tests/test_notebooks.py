@@ -233,8 +233,19 @@ def test_reach_miss_execution_override_defaults_to_the_runs_own_and_refuses_bad_
     with pytest.raises(ValueError, match="--ensemble-weight is only used with --execution ensemble"):
         execution_of(own, "open_loop", 0.1)
     # the weight open loop does not use is not recorded as if it had been
-    assert execution_record(*execution_of(own, "open_loop")) == {"execution": "open_loop", "ensemble_weight": None}
-    assert execution_record(*execution_of(own)) == {"execution": "ensemble", "ensemble_weight": 0.03}
+    assert execution_record(*execution_of(own, "open_loop")) == {
+        "execution": "open_loop", "ensemble_weight": None, "open_loop_steps": 0}
+    assert execution_record(*execution_of(own)) == {
+        "execution": "ensemble", "ensemble_weight": 0.03, "open_loop_steps": None}
+    # --open-loop-steps: the run's own unless given, only with open loop, within 0..C
+    from experiments.diagnostics.reach_misses import open_loop_steps_of
+    ol = dataclasses.replace(own, execution="open_loop", open_loop_steps=4)
+    assert open_loop_steps_of(ol, "open_loop") == 4 and open_loop_steps_of(ol, "open_loop", 8) == 8
+    assert open_loop_steps_of(ol, "ensemble") == 0
+    with pytest.raises(ValueError, match="--open-loop-steps is only used with --execution open_loop"):
+        open_loop_steps_of(own, "ensemble", 4)
+    with pytest.raises(ValueError, match=r"--open-loop-steps=17; allowed: 0..16"):
+        open_loop_steps_of(ol, "open_loop", 17)
 
 
 def test_reach_action_saturation_and_offset_bins_match_a_loop():

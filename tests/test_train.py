@@ -170,6 +170,9 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(agent=AgentConfig(act_ascent_after=-1)), "agent.act_ascent_after"),
         (dict(presample_block=3), "presample_block"),  # 3 does not divide the 256 updates
         (dict(presample_block=-1), "presample_block"),
+        (dict(execution="open_loop", open_loop_steps=17), "open_loop_steps"),  # C = 16
+        (dict(execution="open_loop", open_loop_steps=-2), "open_loop_steps"),
+        (dict(open_loop_steps=4), "open_loop_steps"),  # needs execution='open_loop'
     ],
 )
 def test_bad_config_names_field(change, field):

@@ -47,7 +47,7 @@ def ascent(run_dir: Path, etas: list[float], steps: int, episodes: int, seed: in
     # η is traced, so one compiled evaluator serves every η; η = 0 returns π(s) exactly (the
     # chunk is tanh-bounded, so the clip leaves it as it is)
     ev = make_evaluator(benv, r.trainer.agent, cfg.execution, cfg.ensemble_weight,
-                        cfg.agent.chunk_len, ascent_steps=steps)
+                        cfg.agent.chunk_len, ascent_steps=steps, open_loop_steps=cfg.open_loop_steps)
     rows = []
     for eta in etas:
         m = jax.device_get(ev(actor, r.const.obs_norm, key, r.const.act_norm, critic, jnp.float32(eta)))

@@ -16,8 +16,9 @@ the imitation (which target it heads for). Prints a table and writes JSON.
 
   python -m experiments.diagnostics.reach_misses RUN_DIR [RUN_DIR ...] --episodes 64 --out FILE.json
 
-``--execution`` / ``--ensemble-weight`` replace the run's own way of executing its chunks
-(``TrainConfig.execution``, ``ensemble_weight``) at test time, to ask whether the near-miss stall
+``--execution`` / ``--ensemble-weight`` / ``--open-loop-steps`` replace the run's own way of
+executing its chunks (``TrainConfig.execution``, ``ensemble_weight``, ``open_loop_steps``) at
+test time, to ask whether the near-miss stall
 comes from how the chunks are executed rather than from what the actor learned.
 """
 
@@ -65,13 +66,25 @@ def execution_of(cfg, execution: str | None = None, ensemble_weight: float | Non
     return exe, w
 
 
-def execution_record(exe: str, w: float) -> dict:
-    """What the JSON records of the execution: the weight only where the ensemble used it."""
-    return {"execution": exe, "ensemble_weight": w if exe == "ensemble" else None}
+def execution_record(exe: str, w: float, open_loop_steps: int = 0) -> dict:
+    """What the JSON records of the execution: the weight only where the ensemble used it, the
+    actions per chunk only in open loop."""
+    return {"execution": exe, "ensemble_weight": w if exe == "ensemble" else None,
+            "open_loop_steps": open_loop_steps if exe == "open_loop" else None}
+
+
+def open_loop_steps_of(cfg, exe: str, open_loop_steps: int | None = None) -> int:
+    """The run's own ``open_loop_steps`` unless overridden; only open loop uses it."""
+    k = getattr(cfg, "open_loop_steps", 0) if open_loop_steps is None else int(open_loop_steps)
+    if open_loop_steps is not None and exe != "open_loop":
+        raise ValueError(f"--open-loop-steps is only used with --execution open_loop (got {exe!r})")
+    if not 0 <= k <= cfg.agent.chunk_len:
+        raise ValueError(f"--open-loop-steps={k}; allowed: 0..{cfg.agent.chunk_len} (0: the whole chunk)")
+    return k if exe == "open_loop" else 0
 
 
 def evaluate_recorded(run_dir: Path, episodes: int, seed: int, execution: str | None = None,
-                      ensemble_weight: float | None = None):
+                      ensemble_weight: float | None = None, open_loop_steps: int | None = None):
     """A reach run's latest checkpoint evaluated on ``episodes`` fresh resets (PRNG ``seed``)
     with its env data recorded: (restored run, execution, weight, evaluator output). Shared by
     this diagnostic and ``reach_actions``."""
@@ -80,17 +93,21 @@ def evaluate_recorded(run_dir: Path, episodes: int, seed: int, execution: str | 
     if cfg.task != "reach_target_dual":
         raise ValueError(f"run {run_dir}: task is {cfg.task!r}; this diagnostic needs reach_target_dual")
     exe, w = execution_of(cfg, execution, ensemble_weight)
+    k = open_loop_steps_of(cfg, exe, open_loop_steps)
     from envs.core import BatchEnv
 
     benv = BatchEnv(r.trainer.benv.env, episodes)
-    ev = make_evaluator(benv, r.trainer.agent, exe, w, cfg.agent.chunk_len, record=True)
+    ev = make_evaluator(benv, r.trainer.agent, exe, w, cfg.agent.chunk_len, record=True, open_loop_steps=k)
     out = jax.device_get(ev(r.ts.agent.actor, r.const.obs_norm, jax.random.PRNGKey(seed), r.const.act_norm))
+    out["open_loop_steps"] = k  # what the evaluator used (0 outside open loop)
     return r, exe, w, out
 
 
 def misses(run_dir: Path, episodes: int, seed: int, execution: str | None = None,
-           ensemble_weight: float | None = None) -> dict:
-    r, exe, w, out = evaluate_recorded(run_dir, episodes, seed, execution, ensemble_weight)
+           ensemble_weight: float | None = None, open_loop_steps: int | None = None) -> dict:
+    r, exe, w, out = evaluate_recorded(run_dir, episodes, seed, execution, ensemble_weight,
+                                       open_loop_steps)
+    k = out["open_loop_steps"]
     env = r.trainer.benv.env
     data, fin = out["trajectory"], np.asarray(out["finished_by"])  # [T, N, ...], [T, N]
     errs = jax.vmap(jax.vmap(env.wrist_errors))(data)  # [T, N, 2, 3]
@@ -106,7 +123,7 @@ def misses(run_dir: Path, episodes: int, seed: int, execution: str | None = None
 
     return {
         "run": str(run_dir), "step": r.step, "episodes": episodes, "seed": seed,
-        **execution_record(exe, w),
+        **execution_record(exe, w, k),
         "success_rate": float(success.mean()), "eval_success_rate": float(out["eval/success_rate"]),
         "closest_fail": q(closest[fails]), "final_fail": q(final[fails]),
         "best_left_fail": q(best[fails, 0]), "best_right_fail": q(best[fails, 1]),
@@ -125,13 +142,17 @@ def main(argv=None):
                     help="execute the chunks this way instead of the run's own")
     ap.add_argument("--ensemble-weight", type=float, default=None,
                     help="temporal-ensemble weight instead of the run's own (with ensemble execution)")
+    ap.add_argument("--open-loop-steps", type=int, default=None,
+                    help="actions executed per chunk instead of the run's own (with open-loop execution; 0: all C)")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {a.episodes}")
-    res = [misses(Path(d), a.episodes, a.seed, a.execution, a.ensemble_weight) for d in a.runs]
+    res = [misses(Path(d), a.episodes, a.seed, a.execution, a.ensemble_weight, a.open_loop_steps)
+           for d in a.runs]
     for x in res:
         c = x["closest_fail"]
-        how = x["execution"] + ("" if x["ensemble_weight"] is None else f", w={x['ensemble_weight']:g}")
+        how = (x["execution"] + ("" if x["ensemble_weight"] is None else f", w={x['ensemble_weight']:g}")
+               + (f", {x['open_loop_steps']} per chunk" if x["open_loop_steps"] else ""))
         print(f"{Path(x['run']).name} @ {x['step']} ({how}): success {x['success_rate']:.3f} "
               f"(evaluator {x['eval_success_rate']:.3f}); failures n={c['n']}"
               + (f" closest median {c['median']:.3f} m (p10 {c['p10']:.3f}, p90 {c['p90']:.3f}),"

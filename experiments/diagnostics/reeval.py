@@ -37,7 +37,8 @@ def reeval(run_dir: Path, episodes: int, seed: int, execution: str | None = None
 
     benv = BatchEnv(r.trainer.benv.env, episodes)
     ev = make_evaluator(benv, r.trainer.agent, exe, cfg.ensemble_weight, cfg.agent.chunk_len,
-                        cfg.frame_stack if cfg.obs == "pixels" else 0)
+                        cfg.frame_stack if cfg.obs == "pixels" else 0,
+                        open_loop_steps=cfg.open_loop_steps if exe == "open_loop" else 0)
     m = jax.device_get(ev(r.ts.agent.actor, r.const.obs_norm, jax.random.PRNGKey(seed), r.const.act_norm))
     metrics = {k.removeprefix("eval/"): float(v) for k, v in in_order(m, benv.env.progress_names).items()}
     return {"run": str(run_dir), "task": cfg.task, "method": cfg.method, "step": r.step,
