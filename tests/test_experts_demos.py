@@ -252,3 +252,26 @@ def test_cli_expert_options(tmp_path):
     for bad in ("{not json", "[1, 2]"):
         with pytest.raises(SystemExit):
             demos_mod.main(["--task", "reach_target_dual", "--out", out, "--expert-options", bad])
+
+
+def test_reach_overshoot_moves_only_the_path_end_past_the_aim():
+    """overshoot=d: the plan's end point moves d metres past the aim along via -> aim, nothing
+    else in the plan changes; 0 is the original plan; out-of-range values are refused."""
+    env = envs.make("reach_target_dual")
+    keys = jax.random.split(jax.random.key(3), 8)
+    s0 = jax.jit(env.reset)(jax.random.key(0))
+
+    def plans_of(ex):
+        return jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda k: ex.init(k, s0)))(keys))
+
+    base, over = plans_of(make_expert(env)), plans_of(make_expert(env, overshoot=0.05))
+    for k in base:
+        if k != "aim":
+            np.testing.assert_array_equal(over[k], base[k])
+    d = base["aim"] - base["via"]
+    want = base["aim"] + 0.05 * d / np.linalg.norm(d, axis=-1, keepdims=True)
+    np.testing.assert_allclose(over["aim"], want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(over["aim"] - base["aim"], axis=-1), 0.05, rtol=1e-4)
+    for bad in (-0.01, 0.5, "far"):
+        with pytest.raises(ValueError, match=r"overshoot=.*allowed: a number of metres in \[0, 0.3\]"):
+            make_expert(env, overshoot=bad)

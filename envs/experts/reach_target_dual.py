@@ -3,6 +3,12 @@ through a random via point to its target; damped least-squares IK (position only
 
 Per-seed variation: how far the base advances and turns, how much it shifts sideways, each
 arm's start delay and duration, the via point, a small aim offset inside the success radius.
+
+``overshoot`` (m, default 0: the original demos): the path's end point moves that far past the
+aim point along the via → aim direction, same timing, so a wrist still moves at speed where it
+crosses the 0.1-m success radius instead of easing in to a stop there (the smoothstep has zero
+velocity at its end). The episode ends at success, so the demos never show the overshoot
+itself; they show a decisive approach through the line.
 """
 
 from __future__ import annotations
@@ -16,8 +22,11 @@ from envs.tasks.reach_target_dual import ReachTargetDual
 
 
 class ReachTargetDualExpert:
-    def __init__(self, env: ReachTargetDual, ik_iters: int = 6):
+    def __init__(self, env: ReachTargetDual, ik_iters: int = 6, overshoot: float = 0.0):
+        if not (isinstance(overshoot, (int, float)) and 0.0 <= overshoot <= 0.3):
+            raise ValueError(f"overshoot={overshoot!r}; allowed: a number of metres in [0, 0.3]")
         self.env = env
+        self.overshoot = float(overshoot)
         self.ik = [robot.ArmIK.from_model(env.mj_model, s, site="wrist") for s in robot.SIDES]
         self.ik_iters = ik_iters
 
@@ -42,6 +51,9 @@ class ReachTargetDualExpert:
         wrist0 = state.data.site_xpos[self.env.idx.wrist_site]  # [2, 3]
         via = 0.5 * (wrist0 + targets) + u(ks[6], -0.06, 0.06, (2, 3))
         aim = targets + u(ks[7], -0.025, 0.025, (2, 3))
+        if self.overshoot > 0:  # python-level: overshoot=0 traces the original program
+            d = aim - via
+            aim = aim + self.overshoot * d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-6)
         return {
             "base0": state.data.ctrl[self.env.idx.base_act],
             "base_target": base_target,
