@@ -38,10 +38,9 @@ def inline_jits(fn: Callable) -> Callable:
     calls"; experiments/results/update_rate_2026-12-21/)."""
 
     def inlined(*args):
-        closed = jax.make_jaxpr(fn)(*args)
-        out_tree = jax.tree.structure(jax.eval_shape(fn, *args))
+        closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
         outs = _eval_inlined(closed.jaxpr, closed.consts, jax.tree.leaves(args))
-        return jax.tree.unflatten(out_tree, outs)
+        return jax.tree.unflatten(jax.tree.structure(shapes), outs)
 
     return inlined
 
@@ -62,7 +61,7 @@ def _eval_inlined(jaxpr, consts, args):
             sub = eqn.params["jaxpr"]
             outs = _eval_inlined(sub.jaxpr, sub.consts, ins)
         else:
-            params = eqn.primitive.get_bind_params(eqn.params)  # jax < 0.5: (subfuns, params)
+            params = eqn.primitive.get_bind_params(eqn.params)  # older jax: (subfuns, params)
             subfuns, params = params if isinstance(params, tuple) else ((), params)
             with eqn.ctx.manager:
                 outs = eqn.primitive.bind(*subfuns, *ins, **params)

@@ -75,7 +75,7 @@ def execution_record(exe: str, w: float, open_loop_steps: int = 0) -> dict:
 
 def open_loop_steps_of(cfg, exe: str, open_loop_steps: int | None = None) -> int:
     """The run's own ``open_loop_steps`` unless overridden; only open loop uses it."""
-    k = getattr(cfg, "open_loop_steps", 0) if open_loop_steps is None else int(open_loop_steps)
+    k = cfg.open_loop_steps if open_loop_steps is None else int(open_loop_steps)
     if open_loop_steps is not None and exe != "open_loop":
         raise ValueError(f"--open-loop-steps is only used with --execution open_loop (got {exe!r})")
     if not 0 <= k <= cfg.agent.chunk_len:
@@ -99,7 +99,6 @@ def evaluate_recorded(run_dir: Path, episodes: int, seed: int, execution: str | 
     benv = BatchEnv(r.trainer.benv.env, episodes)
     ev = make_evaluator(benv, r.trainer.agent, exe, w, cfg.agent.chunk_len, record=True, open_loop_steps=k)
     out = jax.device_get(ev(r.ts.agent.actor, r.const.obs_norm, jax.random.PRNGKey(seed), r.const.act_norm))
-    out["open_loop_steps"] = k  # what the evaluator used (0 outside open loop)
     return r, exe, w, out
 
 
@@ -107,7 +106,7 @@ def misses(run_dir: Path, episodes: int, seed: int, execution: str | None = None
            ensemble_weight: float | None = None, open_loop_steps: int | None = None) -> dict:
     r, exe, w, out = evaluate_recorded(run_dir, episodes, seed, execution, ensemble_weight,
                                        open_loop_steps)
-    k = out["open_loop_steps"]
+    k = open_loop_steps_of(r.cfg, exe, open_loop_steps)  # what the evaluator used
     env = r.trainer.benv.env
     data, fin = out["trajectory"], np.asarray(out["finished_by"])  # [T, N, ...], [T, N]
     errs = jax.vmap(jax.vmap(env.wrist_errors))(data)  # [T, N, 2, 3]
