@@ -296,6 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-going", action="store_true",
                    help="after a failed run, go on with the others (exit code 1 at the end)")
     p.add_argument("--summary-only", action="store_true", help="train nothing; rewrite summary.json")
+    p.add_argument("--check", action="store_true",
+                   help="train nothing and write nothing: build and validate every run's config, "
+                        "print the runs and the programs they make, exit (a device call's "
+                        "arguments checked here before the call)")
     p.add_argument("--compile-cache", default=str(DEFAULT_CACHE),
                    help="XLA persistent compilation cache folder (default %(default)s)")
     p.add_argument("--no-compile-cache", action="store_true")
@@ -991,6 +995,14 @@ def main(argv: list[str] | None = None) -> dict:
     out_root = Path(args.out_root) if args.out_root else DEFAULT_OUT_ROOT
     grid_dir = out_root / name
     check_specs(specs)
+    if args.check:
+        groups = group_specs(specs) if args.vmap_seeds else [[sp] for sp in specs]
+        print(f"check: grid {grid_dir}: {len(specs)} runs as {len(groups)} program"
+              f"{'s' if len(groups) != 1 else ''}, configs valid")
+        for g in groups:
+            print("  " + " + ".join(sp.folder for sp in g))
+        return {"summary": None, "status": {sp.folder: "checked" for sp in specs},
+                "grid_dir": str(grid_dir), "failures": []}
     if not args.force:
         check_existing(specs, grid_dir)
     if args.extend and not args.summary_only:

@@ -105,3 +105,29 @@ def test_run_grid_refuses_a_max_wall_too_close_to_the_deadline(tmp_path, setting
     else:
         assert r.returncode == 2 and f"{setting} leaves less than 60 s" in r.stderr
         assert "max_wall_s <= 240" in r.stderr and not out.exists()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("awk") is None,
+                    reason="needs bash and awk")
+@pytest.mark.parametrize("setting,error", [("agent.nstep=4", None),
+                                           ("agent.bc_past_end=maybe", "agent.bc_past_end"),
+                                           ("max_wall_s=250", "leaves less than 60 s")])
+def test_run_grid_check_only_validates_without_training(tmp_path, setting, error):
+    """AC3_CHECK_ONLY=1 (run here before a device call): the deadline check and every run's
+    config validated (experiments.run --check), no $OUT needed, nothing trained or written."""
+    code = _copy_code(tmp_path / "code")
+    env = dict(os.environ, AC3_CHECK_ONLY="1", JAX_PLATFORMS="cpu",
+               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    env.pop("OUT", None)
+    env.pop("AC3_GRID_ROOT", None)
+    cmd = ["bash", "experiments/device/run_grid.sh", "g", "300", "1", "--", "--tasks",
+           "probe_countdown", "--methods", "ac3", "bc", "--preset", "smoke", "--seeds", "0", "1",
+           "--vmap-seeds", "--set", setting]
+    r = subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True, timeout=300)
+    if error is None:
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert "4 runs as 2 programs, configs valid" in r.stdout
+        assert "probe_countdown-ac3-s0 + probe_countdown-ac3-s1" in r.stdout
+    else:
+        assert r.returncode != 0 and error in r.stderr
+    assert not (code / "experiments" / "results" / "g").exists()

@@ -22,6 +22,21 @@ if ! git diff --quiet HEAD -- .; then
   echo "error: uncommitted changes to tracked files; commit them first (the snapshot is HEAD)" >&2
   exit 1
 fi
-rm -rf .snap && mkdir .snap && git archive HEAD | tar x -C .snap
-mkdir -p .snap/demos && cp demos/*.npz .snap/demos/
+# The snapshot leaves out experiments/results/ (18 MiB of earlier grids' logs and figures; no run
+# reads it): the device tool refuses a call whose tracked tree plus carried paths pass 64 MiB,
+# and with a pixel demo file (12 MiB) in .snap/demos the full snapshot did (2026-12-22).
+rm -rf .snap && mkdir .snap && git archive HEAD -- . ':(exclude)experiments/results' | tar x -C .snap
+mkdir -p .snap/experiments/results .snap/demos && cp demos/*.npz .snap/demos/
 echo "snapshot of $(git rev-parse --short HEAD) in .snap ($(du -sh .snap | cut -f1)); carry .whl .snap .vendor"
+# What the device tool will count: the tracked tree, untracked files git does not ignore, and
+# the carried folders (limit 64 MiB).
+kib() { du -sk "$@" 2>/dev/null | awk '{s += $1} END {print s + 0}'; }
+tracked=$(git ls-files -z | xargs -0 du -ck 2>/dev/null | tail -n 1 | cut -f1)
+untracked=$(git ls-files -z -o --exclude-standard | xargs -0 -r du -ck 2>/dev/null | tail -n 1 | cut -f1)
+total=$(( tracked + ${untracked:-0} + $(kib .whl .snap .vendor) ))
+echo "device carry: $(( total / 1024 )) MiB of 64 (tracked $(( tracked / 1024 )), untracked" \
+     "$(( ${untracked:-0} / 1024 )), .whl .snap .vendor $(( $(kib .whl .snap .vendor) / 1024 )))"
+if [ "$total" -gt $(( 64 * 1024 )) ]; then
+  echo "error: over the device tool's 64 MiB; drop a demo file from .snap/demos or an untracked file" >&2
+  exit 1
+fi

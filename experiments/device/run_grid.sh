@@ -31,6 +31,11 @@ for a in "$@"; do
       fi ;;
   esac
 done
+# AC3_CHECK_ONLY=1: stop after the checks above and experiments.run's own (--check: every run's
+# config built and validated, nothing trained or written), e.g. here before a device call.
+if [ "${AC3_CHECK_ONLY:-0}" = 1 ]; then
+  exec python -m experiments.run --name "$name" "$@" --check
+fi
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1 MPLBACKEND=Agg
 # AC3_GRID_ROOT: where the grid folder lives (default experiments/results). Put it outside the
