@@ -11,6 +11,7 @@ Variants (``--variants``, default all):
   while_graphs_min1  the same with graphs of any size
   no_graphs     command buffers off: every kernel launched from the host (the baseline of
                 what graphs buy)
+  force_split_k1  the same request through the flag current XLA parses (split K into 1 part)
   no_split_k    no split-K GEMMs: on an H200 (2026-12-16) each backward GRU step's d_hh·W_hᵀ
                 was a split-K Triton GEMM plus a separate reduction kernel; without split-K the
                 reduction and the carry update can fuse into the GEMM's epilogue (one kernel
@@ -43,7 +44,12 @@ VARIANTS = {
     "while_graphs": f"--xla_gpu_enable_command_buffer={_GRAPH_TYPES}",
     "while_graphs_min1": f"--xla_gpu_enable_command_buffer={_GRAPH_TYPES} --xla_gpu_graph_min_graph_size=1",
     "no_graphs": "--xla_gpu_enable_command_buffer=",
+    # jax 0.10.2's XLA (this checkout) no longer parses --xla_gpu_enable_split_k_autotuning
+    # ("Unknown flag", the process dies at start-up; checked 2026-12-22); it does parse
+    # --xla_gpu_experimental_force_split_k, read here as "split K into this many parts", so 1
+    # asks for no split. Both kept: the GPU image's XLA (jax 0.11.2) may know either.
     "no_split_k": "--xla_gpu_enable_split_k_autotuning=false",
+    "force_split_k1": "--xla_gpu_experimental_force_split_k=1",
     # Triton GEMMs for every dot: XLA may then fuse the GRU's gate arithmetic (the producer of
     # the next step's h) into the recurrent matmul, one kernel per step instead of two.
     "triton_any": "--xla_gpu_triton_gemm_any=true",
