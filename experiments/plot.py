@@ -5,7 +5,9 @@
   make plot NAME=main
 
 Writes ``curves_steps.png`` and ``curves_wallclock.png`` into the grid folder (and, for runs
-that logged the evaluator's sub-goal read-outs, ``progress.png``: see ``plot_progress``): one panel per
+that logged the evaluator's sub-goal read-outs, ``progress.png``: see ``plot_progress``; for
+env-step methods, ``online.png``: the collection episodes finished and successful so far, see
+``plot_online``): one panel per
 task, one line per method (ablation variants are methods), mean ± std over seeds (population
 std, shaded) of ``eval/success_rate`` at each evaluation. Evaluations are matched by their
 index: every seed of a config evaluates at the same steps; a seed with fewer evaluations (an
@@ -44,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from experiments.run import DEFAULT_OUT_ROOT, eval_curve, summarize  # noqa: E402
+from experiments.run import DEFAULT_OUT_ROOT, eval_curve, read_rows, summarize  # noqa: E402
 
 
 def load_grid(grid_dir: Path, partial: bool = False) -> dict:
@@ -249,6 +251,71 @@ def plot_progress(grid_dir: Path, summary: dict | None = None, partial: bool = F
     return [path]
 
 
+def online_curve(run_dir: Path) -> dict | None:
+    """Cumulative collection episodes and successful ones of an env-step run against env
+    steps, from its train rows (``train/episodes``: episodes finished in the row's logging
+    window; ``train/success_rate``: their success share, NaN for an empty window). One row per
+    step, the last written winning (a resumed run re-logs the steps after its checkpoint).
+    → {steps, episodes, successes} float arrays, or None when no train row has episodes."""
+    by_step = {}
+    for r in read_rows(run_dir):
+        if r.get("kind") == "train" and r.get("train/episodes") is not None:
+            by_step[int(r["step"])] = r
+    if not by_step:
+        return None
+    steps = sorted(by_step)
+    eps = np.array([float(by_step[t]["train/episodes"]) for t in steps])
+    rate = np.array([float(by_step[t].get("train/success_rate") or 0.0) for t in steps])
+    succ = np.where((eps > 0) & np.isfinite(rate), np.round(eps * np.nan_to_num(rate)), 0.0)
+    return {"steps": np.array(steps, np.float64), "episodes": np.cumsum(eps),
+            "successes": np.cumsum(succ)}
+
+
+def plot_online(grid_dir: Path, summary: dict | None = None, partial: bool = False) -> list[Path]:
+    """``online.png``: per task, how much online data each env-step method had collected by
+    each step: cumulative finished collection episodes (dashed) and successful ones (solid),
+    mean over seeds (seeds cut to the shortest log). With many parallel envs of long episodes
+    the first ones finish late (saucepan, 32 envs × 440 steps: 14k env steps; NOTES). BC
+    collects nothing and is left out; no figure (an empty list) when no run logged episodes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grid_dir = Path(grid_dir)
+    s = summary if summary is not None else load_grid(grid_dir, partial)
+    items = []
+    for e in s["entries"]:
+        if e.get("trainer_method", e["method"]) == "bc":
+            continue
+        cs = [c for c in (online_curve(grid_dir / run) for run in e["runs"]) if c is not None]
+        if cs:
+            n = min(len(c["steps"]) for c in cs)
+            items.append((e, {k: np.mean([c[k][:n] for c in cs], 0) for k in cs[0]}, len(cs)))
+    if not items:
+        return []
+    tasks = list(dict.fromkeys(e["task"] for e, _, _ in items))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for j, (e, c, n) in enumerate(x for x in items if x[0]["task"] == task):
+            col = plt.cm.tab10(j % 10)
+            ax.plot(c["steps"], c["successes"], "-", color=col, label=f"{e['method']} (n={n}): successful")
+            ax.plot(c["steps"], c["episodes"], "--", color=col, label=f"{e['method']}: all finished")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("collection episodes (cumulative)")
+        ax.set_title(task)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
+    devices = sorted({e["device"] for e, _, _ in items if e.get("device")})
+    fig.suptitle(f"{s.get('name', grid_dir.name)} — {', '.join(devices)}\nonline data: collection "
+                 "episodes finished and successful, mean over seeds", fontsize=9)
+    fig.tight_layout()
+    path = grid_dir / "online.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [path]
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
     p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__.split("\n\n")[0])
     p.add_argument("grid_dir", nargs="?", help="grid folder (or use --name)")
@@ -273,6 +340,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     paths = plot_grid(grid_dir, tuple(args.extra), args.x_axis, args.partial)
     if not args.extra:
         paths += plot_progress(grid_dir, partial=args.partial)
+        paths += plot_online(grid_dir, partial=args.partial)
     for path in paths:
         print(f"wrote {path}")
     return paths

@@ -91,7 +91,8 @@ def test_plots_written(grid):
     grid_dir, _, _ = grid
     paths = xplot.main([str(grid_dir)])
     # progress.png: the probe has no sub-goals, so its bars are success and the fail rate
-    assert [p.name for p in paths] == ["curves_steps.png", "curves_wallclock.png", "progress.png"]
+    assert [p.name for p in paths] == ["curves_steps.png", "curves_wallclock.png", "progress.png",
+                                       "online.png"]
     entries = json.loads((grid_dir / "summary.json").read_text())["entries"]
     assert all(list(e["progress_mean"]) == ["fail_rate"] for e in entries)
     for p in paths:
@@ -406,3 +407,45 @@ def test_progress_read_outs_reach_the_summary(tmp_path):
     s0 = xrun.summarize(plain, write=False)
     assert "progress_mean" not in s0["entries"][0]
     assert xplot.plot_progress(plain, summary=s0) == []  # nothing to draw, no figure
+
+
+def test_online_curve_counts_collection_episodes(tmp_path):
+    """online_curve: cumulative finished and successful collection episodes against a plain
+    loop over the train rows; an empty window's NaN rate adds none; steps re-logged after a
+    resume count once (the last written); plot_online leaves BC out and draws AC3."""
+    g = tmp_path / "onl"
+    windows = {0: [(64, 0, float("nan")), (128, 4, 0.25), (192, 0, float("nan")), (256, 3, 2 / 3)],
+               1: [(64, 1, 0.0), (128, 2, 0.5), (192, 5, 0.4), (256, 2, 1.0)]}
+    for seed, win in windows.items():
+        d = g / f"t-ac3-s{seed}"
+        _fake_run(d, seed, [[(0, 0.0, 1.0), (128, 0.2, 2.0), (256, 0.3, 3.0)]], 5.0)
+        rows = [{"kind": "train", "step": t, "train/episodes": float(e), "train/success_rate": r}
+                for t, e, r in win]
+        if seed == 1:  # a resume from step 128 re-logs 192 and 256; the second writing wins
+            rows = rows[:2] + [{**rows[2], "train/episodes": 9.0}] + rows[2:]
+        with (d / "metrics.jsonl").open("a") as f:
+            f.write("".join(json.dumps(r) + "\n" for r in rows))
+    bc = g / "t-bc-s0"
+    _fake_run(bc, 0, [[(0, 0.0, 1.0), (128, 0.2, 2.0)]], 5.0)
+    marker = json.loads((bc / "run.json").read_text())
+    (bc / "run.json").write_text(json.dumps({**marker, "label": "bc", "method": "bc", "index": 1}))
+    summ = json.loads((bc / "summary.json").read_text())
+    (bc / "summary.json").write_text(json.dumps({**summ, "method": "bc", "env_steps": 0}))
+    for seed, win in windows.items():
+        c = xplot.online_curve(g / f"t-ac3-s{seed}")
+        eps = succ = 0.0
+        want_e, want_s = [], []
+        for _, e, r in win:
+            eps += e
+            succ += round(e * r) if e and r == r else 0
+            want_e.append(eps)
+            want_s.append(succ)
+        assert c["steps"].tolist() == [64, 128, 192, 256]
+        assert c["episodes"].tolist() == want_e and c["successes"].tolist() == want_s
+    assert xplot.online_curve(bc) is None
+    s = xrun.summarize(g, write=False)
+    assert sorted(e["method"] for e in s["entries"]) == ["ac3", "bc"]
+    (fig,) = xplot.plot_online(g, summary=s)
+    assert fig.name == "online.png" and fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    only_bc = {**s, "entries": [e for e in s["entries"] if e["method"] == "bc"]}
+    assert xplot.plot_online(g, summary=only_bc) == []
