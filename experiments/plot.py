@@ -241,11 +241,18 @@ def plot_progress(grid_dir: Path, summary: dict | None = None, partial: bool = F
         ax.set_title(task)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=8, loc="best")
+    return _finish(fig, grid_dir, "progress.png", s, entries,
+                   "sub-goals reached (last-3-evaluation mean per seed; mean ± std over seeds)")
+
+
+def _finish(fig, grid_dir: Path, filename: str, summary: dict, entries: list, what: str) -> list[Path]:
+    """Title (grid name, the entries' cards, ``what``), save into the grid folder, close."""
+    import matplotlib.pyplot as plt
+
     devices = sorted({e["device"] for e in entries if e.get("device")})
-    fig.suptitle(f"{s.get('name', grid_dir.name)} — {', '.join(devices)}\nsub-goals reached "
-                 "(last-3-evaluation mean per seed; mean ± std over seeds)", fontsize=9)
+    fig.suptitle(f"{summary.get('name', grid_dir.name)} — {', '.join(devices)}\n{what}", fontsize=9)
     fig.tight_layout()
-    path = grid_dir / "progress.png"
+    path = grid_dir / filename
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return [path]
@@ -306,14 +313,8 @@ def plot_online(grid_dir: Path, summary: dict | None = None, partial: bool = Fal
         ax.set_title(task)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
-    devices = sorted({e["device"] for e, _, _ in items if e.get("device")})
-    fig.suptitle(f"{s.get('name', grid_dir.name)} — {', '.join(devices)}\nonline data: collection "
-                 "episodes finished and successful, mean over seeds", fontsize=9)
-    fig.tight_layout()
-    path = grid_dir / "online.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    return _finish(fig, grid_dir, "online.png", s, [e for e, _, _ in items],
+                   "online data: collection episodes finished and successful, mean over seeds")
 
 
 def main(argv: list[str] | None = None) -> list[Path]:
