@@ -83,6 +83,22 @@ def test_run_grid_packs_continues_and_reuses_compile_cache(tmp_path):
         summary = json.loads(t.extractfile("long/probe_countdown-ac3-s0/summary.json").read())
     assert "long/probe_countdown-ac3-s0/summary.attempt1.json" in names
     assert summary["env_steps"] > steps1
+    # grid.log keeps both calls' logs, each after its header line
+    log = (root / "long" / "grid.log").read_text()
+    assert log.count("== ") == 2 and log.index("-- --tasks") < log.rindex("--extend")
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_run_grid_extend_refuses_a_grid_without_checkpoints(tmp_path):
+    """The second call of a two-call run on a machine that was released in between: --extend
+    finds no checkpoint under AC3_GRID_ROOT and stops at once (exit 3) instead of starting
+    the grid over."""
+    code = _copy_code(tmp_path / "code")
+    out = tmp_path / "out"
+    r = _run_grid(code, "long", out, tmp_path / "cache", extra=("--extend",),
+                  grid_root=tmp_path / "grids")
+    assert r.returncode == 3 and "no run of" in r.stderr and "has a checkpoint" in r.stderr
+    assert not out.exists() and not (tmp_path / "grids" / "long").exists()
 
 
 @pytest.mark.skipif(shutil.which("bash") is None or shutil.which("awk") is None,

@@ -44,6 +44,17 @@ export PYTHONUNBUFFERED=1 MPLBACKEND=Agg
 # experiments.run args of that next call so runs stopped by max_wall_s resume.
 root=${AC3_GRID_ROOT:-experiments/results}
 grid=$root/$name
+# The second call of a two-call run (--extend) must find the first call's checkpoints on this
+# machine; if the machine was released between the calls they are gone, and the grid would
+# start over from scratch and spend the call repeating the first one. Refuse instead.
+case " $* " in
+  *" --extend "*)
+    if ! ls -d "$grid"/*/checkpoints > /dev/null 2>&1; then
+      echo "error: --extend but no run of $grid has a checkpoint on this machine (released" \
+           "between the calls?); nothing to continue, nothing run" >&2
+      exit 3
+    fi ;;
+esac
 mkdir -p "$OUT" "$grid"
 # XLA's persistent compilation cache (experiments.run's default --compile-cache): seeded from
 # AC3_CACHE_SEED (a jaxcache.tgz an earlier call returned, carried along) and returned as
@@ -69,7 +80,8 @@ trap pack EXIT
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 20 > "$grid/nvidia_smi.csv" 2>&1 &
 smi=$!
 t0=$(date +%s)
-timeout --kill-after=20 "$train_deadline" python -m experiments.run --name "$name" --out-root "$root" --compile-cache "$cache" "$@" > "$grid/grid.log" 2>&1
+echo "== $(date -u +%FT%TZ) run_grid.sh $name $train_deadline $diag_deadline -- $*" >> "$grid/grid.log"
+timeout --kill-after=20 "$train_deadline" python -m experiments.run --name "$name" --out-root "$root" --compile-cache "$cache" "$@" >> "$grid/grid.log" 2>&1
 echo "grid exit $? after $(( $(date +%s) - t0 )) s" | tee -a "$grid/grid.log"
 kill $smi 2>/dev/null
 
