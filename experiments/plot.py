@@ -272,8 +272,9 @@ def online_curve(run_dir: Path) -> dict | None:
         return None
     steps = sorted(by_step)
     eps = np.array([float(by_step[t]["train/episodes"]) for t in steps])
-    rate = np.array([float(by_step[t].get("train/success_rate") or 0.0) for t in steps])
-    succ = np.where((eps > 0) & np.isfinite(rate), np.round(eps * np.nan_to_num(rate)), 0.0)
+    # an empty window's rate is NaN (or absent): it adds no successes
+    rate = np.nan_to_num(np.array([by_step[t].get("train/success_rate", np.nan) for t in steps], np.float64))
+    succ = np.round(eps * rate)
     return {"steps": np.array(steps, np.float64), "episodes": np.cumsum(eps),
             "successes": np.cumsum(succ)}
 
@@ -340,8 +341,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
             p.error(f"--with: {g} is not a folder")
     paths = plot_grid(grid_dir, tuple(args.extra), args.x_axis, args.partial)
     if not args.extra:
-        paths += plot_progress(grid_dir, partial=args.partial)
-        paths += plot_online(grid_dir, partial=args.partial)
+        summary = load_grid(grid_dir, args.partial)
+        paths += plot_progress(grid_dir, summary)
+        paths += plot_online(grid_dir, summary)
     for path in paths:
         print(f"wrote {path}")
     return paths

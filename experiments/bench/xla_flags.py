@@ -11,11 +11,11 @@ Variants (``--variants``, default all):
   while_graphs_min1  the same with graphs of any size
   no_graphs     command buffers off: every kernel launched from the host (the baseline of
                 what graphs buy)
-  force_split_k1  the same request through the flag current XLA parses (split K into 1 part)
   no_split_k    no split-K GEMMs: on an H200 (2026-12-16) each backward GRU step's d_hh·W_hᵀ
                 was a split-K Triton GEMM plus a separate reduction kernel; without split-K the
                 reduction and the carry update can fuse into the GEMM's epilogue (one kernel
                 less per step, ~32 per update), at the price of fewer CTAs per GEMM
+  force_split_k1  the same request through the flag current XLA parses (split K into 1 part)
   triton_any    Triton GEMMs for any dot (``--xla_gpu_triton_gemm_any``), so XLA may fuse a
                 forward GRU step's gate arithmetic into the next step's recurrent matmul
   triton_only   the same with cuBLAS never chosen by the autotuner (``--xla_gpu_cublas_fallback=false``)

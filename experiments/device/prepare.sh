@@ -33,9 +33,10 @@ echo "snapshot of $(git rev-parse --short HEAD) in .snap ($(du -sh .snap | cut -
 kib() { du -sk "$@" 2>/dev/null | awk '{s += $1} END {print s + 0}'; }
 tracked=$(git ls-files -z | xargs -0 du -ck 2>/dev/null | tail -n 1 | cut -f1)
 untracked=$(git ls-files -z -o --exclude-standard | xargs -0 -r du -ck 2>/dev/null | tail -n 1 | cut -f1)
-total=$(( tracked + ${untracked:-0} + $(kib .whl .snap .vendor) ))
+carried=$(kib .whl .snap .vendor)
+total=$(( tracked + ${untracked:-0} + carried ))
 echo "device carry: $(( total / 1024 )) MiB of 64 (tracked $(( tracked / 1024 )), untracked" \
-     "$(( ${untracked:-0} / 1024 )), .whl .snap .vendor $(( $(kib .whl .snap .vendor) / 1024 )))"
+     "$(( ${untracked:-0} / 1024 )), .whl .snap .vendor $(( carried / 1024 )))"
 if [ "$total" -gt $(( 64 * 1024 )) ]; then
   echo "error: over the device tool's 64 MiB; drop a demo file from .snap/demos or an untracked file" >&2
   exit 1
