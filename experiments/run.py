@@ -685,13 +685,23 @@ def eval_curve(run_dir: Path) -> list[dict]:
 
 
 def _logged_device(run_dir: Path) -> str | None:
-    """The card a run printed at start (``device=... demos=`` in ``<grid>/<run>.log``), or None."""
+    """The card a run printed at start (``device=... demos=`` in ``<grid>/<run>.log``), or None.
+
+    Without a run log (one vmapped program whose output ``run_grid.sh`` kept as ``<grid>/grid.log``)
+    the grid log's card, but only if every program start there names the same card: a grid whose
+    attempts ran on different cards cannot say which card this run's evaluations came from."""
+    pat = r"device=(.+?) demos="
     log = run_dir.parent / f"{run_dir.name}.log"
     try:
-        m = re.search(r"device=(.+?) demos=", log.read_text(errors="replace"))
+        m = re.search(pat, log.read_text(errors="replace"))
+        return m.group(1) if m else None
+    except OSError:
+        pass
+    try:
+        cards = set(re.findall(pat, (run_dir.parent / "grid.log").read_text(errors="replace")))
     except OSError:
         return None
-    return m.group(1) if m else None
+    return cards.pop() if len(cards) == 1 else None
 
 
 def ascent_last3(curve: list[dict]) -> float | None:

@@ -257,6 +257,22 @@ def test_partial_plots_runs_cut_before_their_summary(tmp_path):
     assert not (g / "summary.json").exists()
 
 
+def test_partial_card_from_grid_log(tmp_path):
+    """A cut run without its own log (a vmapped program under ``run_grid.sh``) takes the card
+    from ``grid.log`` when every program start there names one card, and none when they differ."""
+    g = tmp_path / "cut"
+    _fake_run(g / "t-ac3-s0", 0, [[(0, 0.0, 1.0), (64, 0.2, 2.0)]], 5.0)
+    (g / "t-ac3-s0" / "summary.json").unlink()
+    start = "task=t method=ac3 obs=state preset=paper device={} demos=10 seeds=[0, 1] (vmapped)\n"
+    (g / "grid.log").write_text(start.format("NVIDIA H100 80GB HBM3") + "resumed\n"
+                                + start.format("NVIDIA H100 80GB HBM3"))
+    assert xrun.summarize(g, write=False, partial=True)["entries"][0]["device"] == "NVIDIA H100 80GB HBM3"
+    (g / "grid.log").write_text(start.format("NVIDIA H100 80GB HBM3") + start.format("NVIDIA H200"))
+    assert xrun.summarize(g, write=False, partial=True)["entries"][0]["device"] is None
+    (g / "t-ac3-s0.log").write_text(start.format("NVIDIA H200"))
+    assert xrun.summarize(g, write=False, partial=True)["entries"][0]["device"] == "NVIDIA H200"
+
+
 @pytest.mark.parametrize("name", ["nC", "shaping", "actor_all", "chunk_len", "lambda_q", "env_layout",
                                   "actor_demo"])
 def test_ablation_variants_validate(name):
