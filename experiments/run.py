@@ -25,8 +25,8 @@ is continued with the trainer's ``--resume``; a folder with neither is cleared a
 ``--extend`` also continues runs that ``max_wall_s`` stopped (their summary says
 ``stopped_early``) from their last checkpoint, keeping the old summary as
 ``summary.attempt<k>.json``: a run longer than one device call is two calls of the same command
-on a machine that kept the grid folder (``experiments/device/run_grid.sh``, ``AC3_GRID_ROOT``).
-Each run folder gets a marker ``run.json`` (what was asked: preset, method, overrides; attempts,
+on a machine that kept the grid folder (``experiments/device/run_grid.sh``, ``AC3_GRID_ROOT``);
+the second may give another ``max_wall_s`` (``ATTEMPT_ONLY``), nothing else. Each run folder gets a marker ``run.json`` (what was asked: preset, method, overrides; attempts,
 where each attempt's rows start in metrics.jsonl). A finished run asked again with another preset
 or other overrides is an error (use another ``--name`` or ``--force``), never silently reused.
 
@@ -423,10 +423,21 @@ def _write_marker(run_dir: Path, marker: dict) -> None:
     tmp.replace(run_dir / MARKER)
 
 
+# Overrides that only say when an attempt stops, not what the run is: a resumed or extended run
+# may change them (a second device call sized to the budget that is left).
+ATTEMPT_ONLY = ("max_wall_s",)
+
+
+def _comparable(ident: dict) -> dict:
+    over = {k: v for k, v in (ident.get("overrides") or {}).items() if k not in ATTEMPT_ONLY}
+    return {**ident, "overrides": over}
+
+
 def _mismatch(marker: dict | None, sp: RunSpec) -> str | None:
     if marker is None:
         return "it has no run.json marker (not made by experiments/run.py)"
-    want, have = sp.ident(), {k: marker.get(k) for k in sp.ident()}
+    want = _comparable(sp.ident())
+    have = _comparable({k: marker.get(k) for k in sp.ident()})
     diff = [k for k in want if json.dumps(want[k], sort_keys=True) != json.dumps(have[k], sort_keys=True)]
     if diff:
         return "it was made with " + ", ".join(f"{k}={have[k]!r}" for k in diff) + \

@@ -161,8 +161,9 @@ def test_summary_of_varied_and_resumed_runs(tmp_path):
 
 def test_extend_continues_runs_stopped_by_max_wall(tmp_path, grid):
     """``--extend``: runs that max_wall_s stopped resume from their checkpoint (the vmapped
-    pair as one program again), the old summary kept as summary.attempt1.json; without the
-    flag they stay finished; runs that completed their steps are never reopened."""
+    pair as one program again), the old summary kept as summary.attempt1.json, also with another
+    max_wall_s (but not with another setting); without the flag they stay finished; runs that
+    completed their steps are never reopened."""
     argv = ["--name", "ext", "--tasks", "probe_countdown", "--methods", "ac3", "--seeds", "0", "1",
             "--preset", "smoke", "--set", "reward.shaping=none", "--set", "max_wall_s=0.001",
             "--vmap-seeds", "--out-root", str(tmp_path)]
@@ -172,6 +173,11 @@ def test_extend_continues_runs_stopped_by_max_wall(tmp_path, grid):
     before = [json.loads((r / "summary.json").read_text()) for r in runs]
     assert all(b["stopped_early"] and b["env_steps"] < 32 for b in before)
     assert set(xrun.main(argv)["status"].values()) == {"skipped"}
+    # another setting is another run; max_wall_s only sizes an attempt, so an extension may change it
+    other = [a.replace("reward.shaping=none", "reward.shaping=constant") for a in argv]
+    with pytest.raises(ValueError, match="reward.shaping|overrides"):
+        xrun.main(other + ["--extend"])
+    argv = [a.replace("max_wall_s=0.001", "max_wall_s=0.002") for a in argv]
     res = xrun.main(argv + ["--extend"])
     assert res["status"] == {r.name: "resumed" for r in runs}
     for r, b in zip(runs, before):
