@@ -26,8 +26,9 @@ is continued with the trainer's ``--resume``; a folder with neither is cleared a
 ``stopped_early``) from their last checkpoint, keeping the old summary as
 ``summary.attempt<k>.json``: a run longer than one device call is two calls of the same command
 on a machine that kept the grid folder (``experiments/device/run_grid.sh``, ``AC3_GRID_ROOT``);
-the second may give another ``max_wall_s`` (``ATTEMPT_ONLY``), nothing else. Each run folder gets a marker ``run.json`` (what was asked: preset, method, overrides; attempts,
-where each attempt's rows start in metrics.jsonl). A finished run asked again with another preset
+the second may give another ``max_wall_s`` (``ATTEMPT_ONLY``), nothing else. Each run folder
+gets a marker ``run.json`` (what was asked: preset, method, overrides; attempts, where each
+attempt's rows start in metrics.jsonl). A finished run asked again with another preset
 or other overrides is an error (use another ``--name`` or ``--force``), never silently reused.
 
 ``--set key=value`` is passed to the trainer as ``--key value`` (booleans as ``--key`` /
