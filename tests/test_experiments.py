@@ -175,7 +175,7 @@ def test_extend_continues_runs_stopped_by_max_wall(tmp_path, grid):
     assert set(xrun.main(argv)["status"].values()) == {"skipped"}
     # another setting is another run; max_wall_s only sizes an attempt, so an extension may change it
     other = [a.replace("reward.shaping=none", "reward.shaping=constant") for a in argv]
-    with pytest.raises(ValueError, match="reward.shaping|overrides"):
+    with pytest.raises(ValueError, match="reward.shaping"):
         xrun.main(other + ["--extend"])
     argv = [a.replace("max_wall_s=0.001", "max_wall_s=0.002") for a in argv]
     res = xrun.main(argv + ["--extend"])
