@@ -10,10 +10,16 @@
 set -eu
 cd "$(git rev-parse --show-toplevel)"
 [ -x .venv/bin/python ] || make install
-for d in /.whl/ /.snap/ /.vendor/; do
+for d in /.whl/ /.whl-unused/ /.snap/ /.vendor/; do
   grep -qx "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude
 done
 if ! ls .whl/*.whl > /dev/null 2>&1; then bash ../shared/device/fetch_wheels.sh; fi
+# mujoco_studio (the viewer, 8.7 MiB) is never imported by a run: mujoco's __init__ does not load
+# it, and the trainer and envs import without it (checked 2026-12-22 with its import blocked).
+# Parked outside the carry so the tracked tree (23 MiB), the wheels and a pixel demo fit 64 MiB.
+if ls .whl/mujoco_studio-*.whl > /dev/null 2>&1; then
+  mkdir -p .whl-unused && mv .whl/mujoco_studio-*.whl .whl-unused/
+fi
 for t in saucepan_to_hob reach_target_dual; do
   [ -f "demos/$t.npz" ] || .venv/bin/python -m envs.demos --task "$t" --out "demos/$t.npz"
 done
@@ -31,8 +37,10 @@ echo "snapshot of $(git rev-parse --short HEAD) in .snap ($(du -sh .snap | cut -
 # What the device tool will count: the tracked tree, untracked files git does not ignore, and
 # the carried folders (limit 64 MiB).
 kib() { du -sk "$@" 2>/dev/null | awk '{s += $1} END {print s + 0}'; }
-tracked=$(git ls-files -z | xargs -0 du -ck 2>/dev/null | tail -n 1 | cut -f1)
-untracked=$(git ls-files -z -o --exclude-standard | xargs -0 -r du -ck 2>/dev/null | tail -n 1 | cut -f1)
+# du reads the whole list (xargs split it into several du runs, and `tail -n 1` then kept only
+# the last run's total: 0 MiB tracked where the tree held 23, 2026-12-22).
+tracked=$(git ls-files -z | du -ck --files0-from=- 2>/dev/null | tail -n 1 | cut -f1)
+untracked=$(git ls-files -z -o --exclude-standard | du -ck --files0-from=- 2>/dev/null | tail -n 1 | cut -f1)
 carried=$(kib .whl .snap .vendor)
 total=$(( tracked + ${untracked:-0} + carried ))
 echo "device carry: $(( total / 1024 )) MiB of 64 (tracked $(( tracked / 1024 )), untracked" \
