@@ -126,7 +126,7 @@ class Agent:
                              f"got {net_cfg.encoder_sharing!r}")
         # One encoder for all networks (AC3 only; see NetworkConfig.encoder_sharing). Its
         # parameters are the actor's "encoder" subtree, so acting is the plain actor.
-        self.shared_encoder = use_critic and net_cfg.encoder_sharing == "critic"
+        self.shared_encoder = use_critic and net_cfg.encoder_sharing in ("critic", "joint")
         self.actor_net = networks.ChunkActor(enc(), action_size, C, H, net_cfg.gru, dt, net_cfg.gru_impl)
         self.encoder_net = enc()
         self.actor_trunk_net = networks.ChunkActor(networks.PassFeatures(), action_size, C, H,
@@ -171,7 +171,7 @@ class Agent:
         critic = state.critic_target if target else state.critic
         return {"critic": critic, "encoder": state.actor["encoder"]} if self.shared_encoder else critic
 
-    # ---- shared-encoder pieces (network.encoder_sharing = "critic") ---------------------------
+    # ---- shared-encoder pieces (network.encoder_sharing = "critic" or "joint") ----------------
     def encode(self, enc_params, obs: Obs) -> jax.Array:
         """The encoder alone on the actor's "encoder" parameters: features [N, F]."""
         return self.encoder_net.apply({"params": enc_params}, obs)
@@ -226,7 +226,8 @@ class Agent:
         form; both compute the same losses. ``lambda_q``: a traced λ_Q in place of
         ``cfg.lambda_q`` (runs of one vmapped program that differ in it); None: the config's."""
         if self.shared_encoder and not self.cfg.fused_update:
-            raise ValueError("network.encoder_sharing='critic' needs agent.fused_update=True")
+            raise ValueError(f"network.encoder_sharing={self.net_cfg.encoder_sharing!r} needs "
+                             "agent.fused_update=True")
         if self.use_critic and self.cfg.fused_update:
             return self._update_fused(state, batch, key, actor_batch, lambda_q)
         return self._update_sequential(state, batch, key, actor_batch, lambda_q)
@@ -301,11 +302,14 @@ class Agent:
                             lambda_q: jax.Array | None = None):
         """``fused_grads`` with one shared encoder E (parameters: the actor's "encoder").
 
-        The TD loss alone trains E: its features of the critic batch's s_t are the only ones
-        with a backward pass. E's features of the actor batch's s_t and of s_{t+n} are computed
+        ``encoder_sharing = "critic"``: the TD loss alone trains E: its features of the critic
+        batch's s_t are the only ones with a backward pass. E's features of the actor batch's s_t and of s_{t+n} are computed
         forward only and enter the actor trunk, the actor's Q term and the target critics with
         the gradient stopped. The actor's gradient is returned as one tree: the trunk's from the
-        actor loss, "encoder" from the TD loss (both applied by the actor's optimiser)."""
+        actor loss, "encoder" from the TD loss (both applied by the actor's optimiser).
+        ``"joint"``: the same, and E's features of the actor batch's s_t also carry the actor
+        loss's gradient through the trunk (the critics still read them gradient-stopped), so
+        "encoder" is the sum of the TD and the actor loss's gradients."""
         cfg = self.cfg
         lam_q = cfg.lambda_q if lambda_q is None else lambda_q
         ab = batch if actor_batch is None else actor_batch
@@ -313,16 +317,27 @@ class Agent:
         enc_p = state.actor["encoder"]
         trunk_p = {k: v for k, v in state.actor.items() if k != "encoder"}
         sg = jax.lax.stop_gradient
+        # "joint": the actor's loss also trains E, through the trunk's input only (E's features
+        # stay gradient-stopped where the critics read them for the actor's Q term and for y).
+        actor_trains_enc = self.net_cfg.encoder_sharing == "joint"
+        ab_vjp = None
         f_c, enc_vjp = jax.vjp(lambda p: self.encode(p, batch.obs), enc_p)
         if actor_batch is None:
             f_ab, f_next = f_c, self.encode(enc_p, batch.next_obs)
+        elif actor_trains_enc:  # the actor batch's features need a backward, s_{t+n}'s do not
+            f_ab, ab_vjp = jax.vjp(lambda p: self.encode(p, ab.obs), enc_p)
+            f_next = self.encode(enc_p, batch.next_obs)
         else:
             both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ab.obs, batch.next_obs)
             f_both = self.encode(enc_p, both)
             f_ab, f_next = f_both[:n], f_both[n:]
         f_ab, f_next = sg(f_ab), sg(f_next)
-        pred_all, trunk_vjp = jax.vjp(
-            lambda p: self.actor_trunk_apply(p, jnp.concatenate([f_ab, f_next])), trunk_p)
+        if actor_trains_enc:
+            pred_all, trunk_vjp = jax.vjp(
+                lambda p, fa: self.actor_trunk_apply(p, jnp.concatenate([fa, f_next])), trunk_p, f_ab)
+        else:
+            pred_all, trunk_vjp = jax.vjp(
+                lambda p: self.actor_trunk_apply(p, jnp.concatenate([f_ab, f_next])), trunk_p)
         pred, next_a = pred_all[:n], pred_all[n:]
         merged = cfg.target_in_joint_pass
         if merged:  # the target twins become copy 2 of the joint pass
@@ -350,8 +365,13 @@ class Agent:
             g_c, g_pred, g_f, m_c, m_a = self._joint_grads_shared(
                 state, batch, ab, pred, next_a, f_c, f_ab, f_next, merged, lam_q, target,
                 None if merged else y)
-        (g_trunk,) = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+        g_trunk, *g_fa = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+        if actor_trains_enc and actor_batch is None:  # the actor read f_c's values
+            g_f = g_f + g_fa[0].astype(g_f.dtype)
         (g_enc,) = enc_vjp(g_f)
+        if ab_vjp is not None:
+            (g_enc_a,) = ab_vjp(g_fa[0])
+            g_enc = jax.tree.map(jnp.add, g_enc, g_enc_a)
         return g_c, {**g_trunk, "encoder": g_enc}, {**m_c, **m_a}
 
     def _joint_grads_shared(self, state, batch, ab, pred, next_a, f_c, f_ab, f_next, merged,

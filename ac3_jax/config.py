@@ -49,7 +49,7 @@ class NetworkConfig:
     """Pixel encoder: the per-camera conv towers vmapped over the camera axis ("vmap": each conv
     becomes one grouped conv) or one ordinary conv per camera on its slice of the same stacked
     parameters ("loop"). Same parameters and outputs; which is faster is for the GPU to say."""
-    encoder_sharing: Literal["separate", "critic"] = "separate"
+    encoder_sharing: Literal["separate", "critic", "joint"] = "separate"
     """AC3 only (chunk-wise BC has one network and trains its own encoder). "separate": actor,
     each critic and each target critic own an encoder (5 encoders). "critic": one encoder,
     stored in the actor's parameters (so acting and evaluation are unchanged) but trained by the
@@ -59,7 +59,13 @@ class NetworkConfig:
     With pixels the encoders are most of an update's FLOPs: shared, one update encodes each
     image once and back-propagates through the critic batch only. Needs agent.fused_update.
     The actor's optimiser applies the encoder's TD gradient, so with agent.max_grad_norm > 0 the
-    actor's clip covers it too (off by default)."""
+    actor's clip covers it too (off by default). "joint": the same single encoder, trained by
+    the TD loss and by the actor's loss (BC and Q terms) through the actor trunk's input; the
+    critics still read its features gradient-stopped in the actor's Q term and in y. One more
+    encoder backward per update (the actor batch's s_t) than "critic". Why: with "critic" the
+    actor's BC loss from pixels stayed at 0.27-0.47 at 9.5k updates where pixel BC, whose loss
+    trains its encoder, was at 0.04 (results/pixac3_2026-12-22/): TD-trained features alone
+    did not let the actor imitate the demos. The paper_pixels default since 2026-12-22."""
 
 
 @dataclass(frozen=True)
@@ -325,10 +331,11 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(cfg.network.dtype in ("float32", "bfloat16"), f"network.dtype={cfg.network.dtype!r}; allowed: 'float32', 'bfloat16'")
     need(cfg.network.view_towers in ("vmap", "loop"),
          f"network.view_towers={cfg.network.view_towers!r}; allowed: 'vmap', 'loop'")
-    need(cfg.network.encoder_sharing in ("separate", "critic"),
-         f"network.encoder_sharing={cfg.network.encoder_sharing!r}; allowed: 'separate', 'critic'")
-    need(not (cfg.method == "ac3" and cfg.network.encoder_sharing == "critic" and not a.fused_update),
-         "network.encoder_sharing='critic' needs agent.fused_update=True (the sequential update has no shared-encoder form)")
+    need(cfg.network.encoder_sharing in ("separate", "critic", "joint"),
+         f"network.encoder_sharing={cfg.network.encoder_sharing!r}; allowed: 'separate', 'critic', 'joint'")
+    need(not (cfg.method == "ac3" and cfg.network.encoder_sharing != "separate" and not a.fused_update),
+         f"network.encoder_sharing={cfg.network.encoder_sharing!r} needs agent.fused_update=True "
+         "(the sequential update has no shared-encoder form)")
     need(not (a.side_streams and not a.fused_update),
          "agent.side_streams=True needs agent.fused_update=True (the sequential update's parts all chain)")
     need(not (a.side_streams and a.target_in_joint_pass),

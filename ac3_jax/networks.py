@@ -179,7 +179,7 @@ class PassFeatures(nn.Module):
         return obs["feature"]
 
 
-ENCODER_SHARING = ("separate", "critic")
+ENCODER_SHARING = ("separate", "critic", "joint")
 
 
 def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str],

@@ -92,13 +92,17 @@ def test_fused_gradients_with_own_actor_batch():
     assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(g_a), jax.tree.leaves(g_shared)))
 
 
+@pytest.mark.parametrize("sharing", ["critic", "joint"])
 @pytest.mark.parametrize("own_actor_batch", [False, True])
-def test_shared_encoder_gradients_equal_their_definition(own_actor_batch):
+def test_shared_encoder_gradients_equal_their_definition(own_actor_batch, sharing):
     """network.encoder_sharing='critic': the encoder (the actor's "encoder" parameters) gets the
     TD loss's gradient only; the actor trunk gets the actor loss's gradient on the encoder's
     features with the gradient stopped; the target critics read the online encoder's features
-    of s'. Reference: jax.grad of the two losses written out from these definitions."""
-    agent = _agent(encoder_sharing="critic", actor_batch="success" if own_actor_batch else "shared")
+    of s'. 'joint': the encoder gets the actor loss's gradient through the trunk's input too
+    (the critics' reading of the features for the Q term stays stopped). Reference: jax.grad of
+    the two losses written out from these definitions."""
+    joint = sharing == "joint"
+    agent = _agent(encoder_sharing=sharing, actor_batch="success" if own_actor_batch else "shared")
     batch = _batch(jax.random.PRNGKey(8))
     ab = _batch(jax.random.PRNGKey(9)).replace(success=jnp.ones((N,), bool)) if own_actor_batch else batch
     state = agent.init(jax.random.PRNGKey(1), batch.obs)
@@ -120,14 +124,17 @@ def test_shared_encoder_gradients_equal_their_definition(own_actor_batch):
         q = agent.critic_feat_apply(critic, agent.encode(enc, batch.obs), batch.actions)
         return losses.td_loss(q, y, batch.valid)[0]
 
-    def actor_loss(trunk):
-        f = sg(agent.encode(state.actor["encoder"], ab.obs))
-        pred = agent.actor_trunk_apply(trunk, f)
-        q = agent.critic_feat_apply(state.critic, f, pred).min(0)
+    def actor_loss(trunk, enc):
+        f = agent.encode(enc, ab.obs)
+        pred = agent.actor_trunk_apply(trunk, f if joint else sg(f))
+        q = agent.critic_feat_apply(state.critic, sg(f), pred).min(0)
         return losses.actor_objective(pred, q, ab, cfg, cfg.lambda_q)[0]
 
     ref_c, ref_enc = jax.grad(critic_loss, argnums=(0, 1))(state.critic, state.actor["encoder"])
-    ref_trunk = jax.grad(actor_loss)(trunk)
+    ref_trunk, ref_enc_a = jax.grad(actor_loss, argnums=(0, 1))(trunk, state.actor["encoder"])
+    # 'critic': the actor loss leaves the encoder alone; 'joint': it adds a nonzero gradient
+    assert any(float(jnp.abs(x).max()) > 0 for x in jax.tree.leaves(ref_enc_a)) == joint
+    ref_enc = jax.tree.map(jnp.add, ref_enc, ref_enc_a)
     g_c, g_a, m = jax.jit(agent.fused_grads)(state, batch, key, ab if own_actor_batch else None)
     assert jax.tree.structure(g_a) == jax.tree.structure(state.actor)
     for got, ref in ((g_c, ref_c), (g_a["encoder"], ref_enc),
@@ -205,6 +212,9 @@ def test_shared_encoder_needs_the_fused_update():
     with pytest.raises(ValueError, match="fused_update"):
         validate(TrainConfig(network=net, agent=AgentConfig(fused_update=False)))
     validate(TrainConfig(network=net, method="bc", agent=AgentConfig(fused_update=False)))  # BC: no critic
+    joint = dataclasses.replace(NetworkConfig(), encoder_sharing="joint")
+    with pytest.raises(ValueError, match="encoder_sharing='joint' needs agent.fused_update"):
+        validate(TrainConfig(network=joint, agent=AgentConfig(fused_update=False)))
     with pytest.raises(ValueError, match="network.encoder_sharing"):
         validate(TrainConfig(network=dataclasses.replace(NetworkConfig(), encoder_sharing="actor")))
 

@@ -217,11 +217,11 @@ def test_make_train_smoke(tmp_path):
     assert any((run_dir / "tb").iterdir())
 
 
-@pytest.mark.parametrize("sharing", ["separate", "critic"])
+@pytest.mark.parametrize("sharing", ["separate", "critic", "joint"])
 def test_pixel_training_smoke(tmp_path, sharing):
     """Pixel mode end to end on the probe's 8×8 camera: frame stacking at acting and sampling
     time, RandomShift, the multi-view CNN in actor, critics and goal net (or one CNN for actor
-    and critics, network.encoder_sharing='critic'); finite metrics."""
+    and critics, network.encoder_sharing='critic' or 'joint'); finite metrics."""
     from envs.core import BatchEnv
     from envs.demo_store import _probe_demos, to_padded_arrays
     from envs.tasks.probe import ProbeCountdown

@@ -95,7 +95,7 @@ VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_j
                    # TrainConfig.presample_block; must divide --updates (the timed scan's length)
                    "train.presample_block": ("0", "8", "25", "50", "100", "200"),
                    "network.gru_impl": ("autodiff", "custom", "pallas"),
-                   "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic"),
+                   "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic", "joint"),
                    # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)
                    "pallas.rows": ("16", "32", "64"), "pallas.cols": ("16", "32", "64", "128"),
                    "pallas.warps": ("1", "2", "4", "8")}
