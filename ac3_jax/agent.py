@@ -303,10 +303,11 @@ class Agent:
         """``fused_grads`` with one shared encoder E (parameters: the actor's "encoder").
 
         ``encoder_sharing = "critic"``: the TD loss alone trains E: its features of the critic
-        batch's s_t are the only ones with a backward pass. E's features of the actor batch's s_t and of s_{t+n} are computed
-        forward only and enter the actor trunk, the actor's Q term and the target critics with
-        the gradient stopped. The actor's gradient is returned as one tree: the trunk's from the
-        actor loss, "encoder" from the TD loss (both applied by the actor's optimiser).
+        batch's s_t are the only ones with a backward pass. E's features of the actor batch's
+        s_t and of s_{t+n} are computed forward only and enter the actor trunk, the actor's Q
+        term and the target critics with the gradient stopped. The actor's gradient is
+        returned as one tree: the trunk's from the actor loss, "encoder" from the TD loss (both
+        applied by the actor's optimiser).
         ``"joint"``: the same, and E's features of the actor batch's s_t also carry the actor
         loss's gradient through the trunk (the critics still read them gradient-stopped), so
         "encoder" is the sum of the TD and the actor loss's gradients."""

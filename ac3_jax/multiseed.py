@@ -39,8 +39,8 @@ import numpy as np
 from ac3_jax.config import TrainConfig, validate
 from ac3_jax.metrics import to_python
 from ac3_jax.train import (DemoArrays, Hyper, RunLog, Trainer, bar_postfix, next_multiple,
-                           precompile_async,
-                           per_iteration, progress_step, start_schedules)
+                           StartupClock, precompile_async, per_iteration, progress_step,
+                           start_schedules)
 
 MEMBER_FIELDS = ("seed", "run_dir", "agent.nstep", "agent.lambda_q")
 """The config fields in which the runs of one vmapped program may differ."""
@@ -197,17 +197,25 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
     k_evals = [k[1] for k in keys]
 
     t0 = time.time()
+    clock = StartupClock()
     states = []
     for run, (k_init, _) in zip(runs, keys):
+        t_i = time.time()
         state_i = trainer.init(k_init)
+        clock.add("init", time.time() - t_i)
         info = state_i[2]
         state_i = state_i[:2]
         if resume:
+            t_i = time.time()
             state_i = run.restore(state_i, log)
+            clock.add("restore", time.time() - t_i)
         run.open(info)
         states.append(state_i)
         del state_i
+    t_i = time.time()
     ts, const = stack(states)  # every leaf [S, ...]; ts is donated to each iteration
+    clock.add("stack", time.time() - t_i)
+    clock.restart()  # the phases above were charged one by one
 
     per_iter = per_iteration(cfg)
     env_h, upd_h = (np.asarray(x) for x in jax.device_get((ts.env_steps, ts.agent.updates)))
@@ -231,8 +239,10 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
            if cfg.precompile else None)
     if step == 0:
         do_eval(ts, 0)
+        clock.mark("step-0 eval")
     if pre is not None:
         pre.join()
+        clock.mark("precompile wait")
     stopped_early = False
     while step < cfg.total_env_steps and not stopped_early:
         ts, m = trainer.vmapped_iteration(ts, const, hyper)  # the old ts is donated: never reuse it
@@ -241,6 +251,7 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
         final = step >= cfg.total_env_steps or stopped_early
         for run, mi in zip(runs, per_seed(m)):
             run.add(mi)
+        clock.finish(log)
         if bar is not None:
             bar.update(per_iter)
         if step >= next_log or final:

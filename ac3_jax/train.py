@@ -69,6 +69,43 @@ def precompile_async(jitted: Any, args: tuple, log: Callable[[str], None] = prin
     return th
 
 
+class StartupClock:
+    """Wall-clock of a run's start-up phases, logged once after the first iteration as
+    ``start-up: init 41.0 s, step-0 eval 30.2 s, precompile wait 3.1 s, first iteration 1.2 s
+    (total 75.5 s)``, so that a device call's log says where the time before its first training
+    row went (a pixel call spent ~255 s of its 545 there, 2026-12-22, with no breakdown).
+    ``add`` charges seconds measured elsewhere to a phase (several runs' inits and restores)."""
+
+    def __init__(self) -> None:
+        self.t = time.time()
+        self.parts: dict[str, float] = {}
+        self.done = False
+
+    def add(self, name: str, seconds: float) -> None:
+        self.parts[name] = self.parts.get(name, 0.0) + seconds
+
+    def mark(self, name: str) -> None:
+        """The time since the last mark (or the clock's start) as phase ``name``."""
+        now = time.time()
+        self.add(name, now - self.t)
+        self.t = now
+
+    def restart(self) -> None:
+        """The next ``mark`` measures from now (after phases charged with ``add``)."""
+        self.t = time.time()
+
+    def line(self) -> str:
+        parts = ", ".join(f"{k} {v:.1f} s" for k, v in self.parts.items())
+        return f"start-up: {parts} (total {sum(self.parts.values()):.1f} s)"
+
+    def finish(self, log: Callable[[str], None]) -> None:
+        """Marks the first iteration and logs the line; later calls do nothing."""
+        if not self.done:
+            self.mark("first iteration")
+            log(self.line())
+            self.done = True
+
+
 @struct.dataclass
 class Constants:
     """Computed once at the start from the demos and the seed; saved with every checkpoint."""
@@ -661,9 +698,12 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
     k_init, k_eval = jax.random.split(key)
 
     t0 = time.time()
+    clock = StartupClock()
     ts, const, info = trainer.init(k_init)
+    clock.mark("init")
     if cfg.resume and run.latest_step() is not None:
         ts, const = run.restore((ts, const), log)
+        clock.mark("restore")
     else:
         run.refuse_overwrite()
     run.open(info)
@@ -681,8 +721,10 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
     pre = precompile_async(trainer._iteration, (ts, const, None), log) if cfg.precompile else None
     if step == 0:
         do_eval(ts, 0)
+        clock.mark("step-0 eval")
     if pre is not None:
         pre.join()
+        clock.mark("precompile wait")
     stopped_early = False
     while step < cfg.total_env_steps and not stopped_early:
         ts, m = trainer.iteration(ts, const)
@@ -690,6 +732,7 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         stopped_early = cfg.max_wall_s > 0 and time.time() - t0 > cfg.max_wall_s
         final = step >= cfg.total_env_steps or stopped_early
         run.add(to_python(jax.device_get(m)))
+        clock.finish(log)
         if bar is not None:
             bar.update(per_iter)
         if step >= next_log or final:

@@ -199,6 +199,18 @@ def test_seed_folder_continues_as_single_run(setup, vmapped, tmp_path, target):
     assert qdiag.load_metrics(v_dir / "s0")["eval"]["step"].tolist() == [0, 16, 32]
 
 
+def _assert_startup_line(logs, phases):
+    """One start-up line, naming ``phases`` in order, each >= 0 s, summing to its total."""
+    lines = [l for l in logs if l.startswith("start-up: ")]
+    assert len(lines) == 1, logs
+    body, total = lines[0][len("start-up: "):].rsplit(" (total ", 1)
+    parts = [p.rsplit(" ", 2) for p in body.split(", ")]
+    assert tuple(p[0] for p in parts) == phases
+    secs = [float(p[1]) for p in parts]
+    assert all(s >= 0 for s in secs) and all(p[2] == "s" for p in parts)
+    assert abs(sum(secs) - float(total.removesuffix(" s)"))) <= 0.05 * len(secs) + 1e-9
+
+
 def test_vmapped_resume_continues_and_refuses_mismatch(setup, vmapped, tmp_path, target):
     cfg, mk, demos = setup
     v_dir, v_sums = vmapped
@@ -213,6 +225,7 @@ def test_vmapped_resume_continues_and_refuses_mismatch(setup, vmapped, tmp_path,
     logs = []
     sums = train_seeds(dataclasses.replace(base, resume=True), [0, 1], mk, demos, log=logs.append)
     assert sum("resumed from" in l and "at step 16" in l for l in logs) == 2
+    _assert_startup_line(logs, ("init", "restore", "stack", "precompile wait", "first iteration"))
     for s, (a, b) in enumerate(zip(v_sums, sums)):
         assert (b["seed"], b["env_steps"], b["updates"], b["vmapped_seeds"]) == (s, 32, 16, 2)
         assert b["retraces"] == 1 and b["compiles"] == 1  # restored inputs: still one executable

@@ -79,7 +79,11 @@ def _leaves(run_dir: Path, step: int, target):
 def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
     env, mk, demos = probe
     cfg_a = tiny_config(tmp_path / "a", total_env_steps=48, checkpoint_every=16)
-    train(cfg_a, mk, demos, log=lambda s: None)
+    logs_a = []
+    train(cfg_a, mk, demos, log=logs_a.append)
+    startup = [l for l in logs_a if l.startswith("start-up: ")]
+    assert len(startup) == 1 and [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
+        "init", "step-0", "precompile", "first"], startup
     run_a = Path(cfg_a.run_dir)
     steps = sorted(int(p.name) for p in (run_a / "checkpoints").iterdir() if p.name.isdigit())
     assert steps[-1] == 48 and 32 in steps
@@ -88,7 +92,12 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
     shutil.copytree(run_a, run_b)
     shutil.rmtree(run_b / "checkpoints" / "48")
     cfg_b = dataclasses.replace(cfg_a, run_dir=str(run_b), resume=True)
-    summary_b = train(cfg_b, mk, demos, log=lambda s: None)
+    logs_b = []
+    summary_b = train(cfg_b, mk, demos, log=logs_b.append)
+    # one start-up line: a resumed run restores and runs no step-0 evaluation
+    startup = [l for l in logs_b if l.startswith("start-up: ")]
+    assert len(startup) == 1 and [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
+        "init", "restore", "precompile", "first"], startup
     # The log is continued, not duplicated, and the summary still sees the earlier evaluations.
     rows = [json.loads(l) for l in (run_b / "metrics.jsonl").read_text().splitlines()]
     keys = [(r["kind"], r["step"]) for r in rows]
