@@ -201,7 +201,7 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
     states = []
     for run, (k_init, _) in zip(runs, keys):
         t_i = time.time()
-        state_i = trainer.init(k_init)
+        state_i = trainer.init(k_init, pretrain_goal=not resume)  # a resume restores it
         clock.add("init", time.time() - t_i)
         info = state_i[2]
         state_i = state_i[:2]

@@ -194,7 +194,13 @@ class Trainer:
         self.vmapped_trace_count = 0
 
     # ---- setup ----------------------------------------------------------------------------------
-    def init(self, key: jax.Array) -> tuple[TrainState, Constants, dict]:
+    def init(self, key: jax.Array, pretrain_goal: bool = True
+             ) -> tuple[TrainState, Constants, dict]:
+        """A fresh state, its constants and the set-up info. ``pretrain_goal=False`` (a resume,
+        whose checkpoint brings the trained goal net and its demo-latent bank): the goal net's
+        initial parameters and a zero bank of the bank's shape and dtype, without the
+        pre-training (~40 s per seed from pixels on the H100, 2026-12-22; the vmapped resume
+        paid it once per seed and threw it away)."""
         cfg = self.cfg
         k_agent, k_goal, k_env, k_train, k_gnet = jax.random.split(key, 5)
         d = self.demos
@@ -223,7 +229,12 @@ class Trainer:
         info = {}
         goal_params = jax.jit(self.agent.goal_net.init)(k_gnet, example)["params"]  # single frames
         use_goal = cfg.method == "ac3" and cfg.reward.shaping != "none"
-        if use_goal:
+        if use_goal and not pretrain_goal:  # restored from the checkpoint right after
+            demo_obs = {k: jnp.asarray(v) for k, v in d.obs.items()}
+            like = jax.eval_shape(lambda p: goal.latent_bank(self.goal_apply, p, demo_obs, lengths,
+                                                             obs_norm), goal_params)
+            bank = jnp.zeros(like.shape, like.dtype)
+        elif use_goal:
             t0 = time.time()
             goal_params, hist = goal.pretrain(
                 self.goal_apply, goal_params, {k: jnp.asarray(v) for k, v in d.obs.items()},
@@ -699,9 +710,10 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
 
     t0 = time.time()
     clock = StartupClock()
-    ts, const, info = trainer.init(k_init)
+    resuming = cfg.resume and run.latest_step() is not None
+    ts, const, info = trainer.init(k_init, pretrain_goal=not resuming)
     clock.mark("init")
-    if cfg.resume and run.latest_step() is not None:
+    if resuming:
         ts, const = run.restore((ts, const), log)
         clock.mark("restore")
     else:

@@ -76,8 +76,12 @@ def _leaves(run_dir: Path, step: int, target):
     return jax.tree.leaves(restored), meta
 
 
-def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
+def test_checkpoint_resume_bit_for_bit(probe, tmp_path, monkeypatch):
     env, mk, demos = probe
+    from ac3_jax import goal as goal_mod
+    pretrains = []
+    real_pretrain = goal_mod.pretrain
+    monkeypatch.setattr(goal_mod, "pretrain", lambda *a, **k: pretrains.append(1) or real_pretrain(*a, **k))
     cfg_a = tiny_config(tmp_path / "a", total_env_steps=48, checkpoint_every=16)
     logs_a = []
     train(cfg_a, mk, demos, log=logs_a.append)
@@ -93,7 +97,9 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path):
     shutil.rmtree(run_b / "checkpoints" / "48")
     cfg_b = dataclasses.replace(cfg_a, run_dir=str(run_b), resume=True)
     logs_b = []
+    assert len(pretrains) == 1  # run A pre-trained its goal net
     summary_b = train(cfg_b, mk, demos, log=logs_b.append)
+    assert len(pretrains) == 1  # the resume did not: the checkpoint brings the goal net and bank
     # one start-up line: a resumed run restores and runs no step-0 evaluation
     startup = [l for l in logs_b if l.startswith("start-up: ")]
     assert len(startup) == 1 and [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
