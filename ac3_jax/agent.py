@@ -333,12 +333,9 @@ class Agent:
             f_both = self.encode(enc_p, both)
             f_ab, f_next = f_both[:n], f_both[n:]
         f_ab, f_next = sg(f_ab), sg(f_next)
-        if actor_trains_enc:
-            pred_all, trunk_vjp = jax.vjp(
-                lambda p, fa: self.actor_trunk_apply(p, jnp.concatenate([fa, f_next])), trunk_p, f_ab)
-        else:
-            pred_all, trunk_vjp = jax.vjp(
-                lambda p: self.actor_trunk_apply(p, jnp.concatenate([f_ab, f_next])), trunk_p)
+        # the features' cotangent g_fa is used by "joint" only; XLA drops it otherwise
+        pred_all, trunk_vjp = jax.vjp(
+            lambda p, fa: self.actor_trunk_apply(p, jnp.concatenate([fa, f_next])), trunk_p, f_ab)
         pred, next_a = pred_all[:n], pred_all[n:]
         merged = cfg.target_in_joint_pass
         if merged:  # the target twins become copy 2 of the joint pass
@@ -366,12 +363,12 @@ class Agent:
             g_c, g_pred, g_f, m_c, m_a = self._joint_grads_shared(
                 state, batch, ab, pred, next_a, f_c, f_ab, f_next, merged, lam_q, target,
                 None if merged else y)
-        g_trunk, *g_fa = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+        g_trunk, g_fa = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
         if actor_trains_enc and actor_batch is None:  # the actor read f_c's values
-            g_f = g_f + g_fa[0].astype(g_f.dtype)
+            g_f = g_f + g_fa
         (g_enc,) = enc_vjp(g_f)
         if ab_vjp is not None:
-            (g_enc_a,) = ab_vjp(g_fa[0])
+            (g_enc_a,) = ab_vjp(g_fa)
             g_enc = jax.tree.map(jnp.add, g_enc, g_enc_a)
         return g_c, {**g_trunk, "encoder": g_enc}, {**m_c, **m_a}
 

@@ -200,22 +200,18 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
     clock = StartupClock()
     states = []
     for run, (k_init, _) in zip(runs, keys):
-        t_i = time.time()
         state_i = trainer.init(k_init, pretrain_goal=not resume)  # a resume restores it
-        clock.add("init", time.time() - t_i)
+        clock.mark("init")
         info = state_i[2]
         state_i = state_i[:2]
         if resume:
-            t_i = time.time()
             state_i = run.restore(state_i, log)
-            clock.add("restore", time.time() - t_i)
+            clock.mark("restore")
         run.open(info)
         states.append(state_i)
         del state_i
-    t_i = time.time()
     ts, const = stack(states)  # every leaf [S, ...]; ts is donated to each iteration
-    clock.add("stack", time.time() - t_i)
-    clock.restart()  # the phases above were charged one by one
+    clock.mark("stack")
 
     per_iter = per_iteration(cfg)
     env_h, upd_h = (np.asarray(x) for x in jax.device_get((ts.env_steps, ts.agent.updates)))

@@ -74,25 +74,18 @@ class StartupClock:
     ``start-up: init 41.0 s, step-0 eval 30.2 s, precompile wait 3.1 s, first iteration 1.2 s
     (total 75.5 s)``, so that a device call's log says where the time before its first training
     row went (a pixel call spent ~255 s of its 545 there, 2026-12-22, with no breakdown).
-    ``add`` charges seconds measured elsewhere to a phase (several runs' inits and restores)."""
+    Marks of one name add up (several runs' inits and restores, one after another)."""
 
     def __init__(self) -> None:
         self.t = time.time()
         self.parts: dict[str, float] = {}
         self.done = False
 
-    def add(self, name: str, seconds: float) -> None:
-        self.parts[name] = self.parts.get(name, 0.0) + seconds
-
     def mark(self, name: str) -> None:
-        """The time since the last mark (or the clock's start) as phase ``name``."""
+        """The time since the last mark (or the clock's start) as (more of) phase ``name``."""
         now = time.time()
-        self.add(name, now - self.t)
+        self.parts[name] = self.parts.get(name, 0.0) + now - self.t
         self.t = now
-
-    def restart(self) -> None:
-        """The next ``mark`` measures from now (after phases charged with ``add``)."""
-        self.t = time.time()
 
     def line(self) -> str:
         parts = ", ".join(f"{k} {v:.1f} s" for k, v in self.parts.items())
@@ -229,21 +222,18 @@ class Trainer:
         info = {}
         goal_params = jax.jit(self.agent.goal_net.init)(k_gnet, example)["params"]  # single frames
         use_goal = cfg.method == "ac3" and cfg.reward.shaping != "none"
+        demo_obs = {k: jnp.asarray(v) for k, v in d.obs.items()} if use_goal else None
         if use_goal and not pretrain_goal:  # restored from the checkpoint right after
-            demo_obs = {k: jnp.asarray(v) for k, v in d.obs.items()}
             like = jax.eval_shape(lambda p: goal.latent_bank(self.goal_apply, p, demo_obs, lengths,
                                                              obs_norm), goal_params)
             bank = jnp.zeros(like.shape, like.dtype)
         elif use_goal:
             t0 = time.time()
-            goal_params, hist = goal.pretrain(
-                self.goal_apply, goal_params, {k: jnp.asarray(v) for k, v in d.obs.items()},
-                lengths, cfg.reward, k_goal, normalize=obs_norm,
-            )
+            goal_params, hist = goal.pretrain(self.goal_apply, goal_params, demo_obs, lengths,
+                                              cfg.reward, k_goal, normalize=obs_norm)
             info["goal/pretrain_s"] = time.time() - t0
             info["goal/loss_first"], info["goal/loss_last"] = hist[0], hist[-1]
-            bank = goal.latent_bank(self.goal_apply, goal_params,
-                                    {k: jnp.asarray(v) for k, v in d.obs.items()}, lengths, obs_norm)
+            bank = goal.latent_bank(self.goal_apply, goal_params, demo_obs, lengths, obs_norm)
         else:
             bank = jnp.zeros((1, cfg.network.goal_dim), jnp.float32)
         const = Constants(demos=demo_store, obs_norm=obs_norm, act_norm=act_norm,
