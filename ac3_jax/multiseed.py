@@ -198,16 +198,19 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
 
     t0 = time.time()
     clock = StartupClock()
-    states = []
+    # The goal nets are pre-trained only after the background compiles have started (as in
+    # train()): these need only the shapes, which the initial parameters and zero banks have.
+    states, infos, goal_inits = [], [], []
     for run, (k_init, _) in zip(runs, keys):
-        state_i = trainer.init(k_init, pretrain_goal=not resume)  # a resume restores it
+        state_i = trainer.init(k_init, pretrain_goal=False)
         clock.mark("init")
-        info = state_i[2]
+        infos.append(state_i[2])
         state_i = state_i[:2]
-        if resume:
+        if resume:  # the checkpoint brings the trained goal net and bank
             state_i = run.restore(state_i, log)
             clock.mark("restore")
-        run.open(info)
+        elif trainer.uses_goal:
+            goal_inits.append((state_i[1].goal_params, state_i[1].obs_norm))
         states.append(state_i)
         del state_i
     ts, const = stack(states)  # every leaf [S, ...]; ts is donated to each iteration
@@ -220,6 +223,29 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
         raise ValueError(f"train_members: the runs start from different steps {sorted(starts)}")
     step = starts.pop()
     next_eval, next_ckpt, next_log, bar = start_schedules(cfg, step)
+
+    def eval_keys(step):
+        return jnp.stack([jax.random.fold_in(k, step) for k in k_evals])
+
+    pre = pre_eval = None
+    if cfg.precompile:
+        pre = precompile_async(trainer.vmapped_jit(), (ts, const, hyper), log)
+        if step == 0:
+            pre_eval = precompile_async(trainer.vmapped_eval_jit(),
+                                        trainer.eval_args(ts, const, eval_keys(0)), log,
+                                        name="precompile-eval")
+    if goal_inits:  # one seed after another, each as train() would
+        params, banks = [], []
+        for info, (k_init, _), (p0, norm) in zip(infos, keys, goal_inits):
+            p, b, ginfo = trainer.pretrain_goal(k_init, p0, norm)
+            params.append(p)
+            banks.append(b)
+            info.update(ginfo)
+        goal_inits.clear()
+        const = const.replace(goal_params=stack(params), goal_bank=stack(banks))
+        clock.mark("goal pre-training")
+    for run, info in zip(runs, infos):
+        run.open(info)
     t_log, step_log, upd_log = time.time(), step, [int(u) for u in upd_h]
 
     def per_seed(m: dict) -> list[dict[str, float]]:
@@ -227,13 +253,13 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
         return [to_python({k: v[i] for k, v in m.items()}) for i in range(S)]
 
     def do_eval(ts, step):
-        ke = jnp.stack([jax.random.fold_in(k, step) for k in k_evals])
-        for run, m in zip(runs, per_seed(trainer.vmapped_evaluate(ts, const, ke))):
+        for run, m in zip(runs, per_seed(trainer.vmapped_evaluate(ts, const, eval_keys(step)))):
             run.log_eval(step, m, time.time() - t0)
 
-    pre = (precompile_async(trainer.vmapped_jit(), (ts, const, hyper), log)
-           if cfg.precompile else None)
     if step == 0:
+        if pre_eval is not None:
+            pre_eval.join()
+            clock.mark("eval compile wait")
         do_eval(ts, 0)
         clock.mark("step-0 eval")
     if pre is not None:

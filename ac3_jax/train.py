@@ -49,11 +49,12 @@ class DemoArrays:
     terminated: Any
 
 
-def precompile_async(jitted: Any, args: tuple, log: Callable[[str], None] = print
-                     ) -> threading.Thread:
+def precompile_async(jitted: Any, args: tuple, log: Callable[[str], None] = print,
+                     name: str = "precompile") -> threading.Thread:
     """Compile ``jitted`` for ``args`` in a background thread while the caller goes on (e.g.
     with the first evaluation, whose compile then overlaps this one); join the thread before
-    the first call. JAX keeps both the trace of ``lower`` and the executable of ``compile`` in
+    the first call (``train`` starts the iteration's and the step-0 evaluation's compiles
+    before the goal-net pre-training). JAX keeps both the trace of ``lower`` and the executable of ``compile`` in
     its in-memory caches, so the call neither traces nor compiles again (checked on CPU with
     ``JAX_LOG_COMPILES=1``: one trace and one compile of the iteration; ``Trainer.trace_count``
     and ``compile_count`` stay 1). A failure here is only logged: the call then compiles as it
@@ -64,7 +65,7 @@ def precompile_async(jitted: Any, args: tuple, log: Callable[[str], None] = prin
         except Exception as e:  # noqa: BLE001
             log(f"background compile failed ({type(e).__name__}: {e}); the first call compiles")
 
-    th = threading.Thread(target=work, name="precompile", daemon=True)
+    th = threading.Thread(target=work, name=name, daemon=True)
     th.start()
     return th
 
@@ -185,17 +186,19 @@ class Trainer:
         self._vmapped_eval = None
         self._vmapped_ascent_eval = None
         self.vmapped_trace_count = 0
+        self._demo_obs = None  # demo_obs(), on first use
 
     # ---- setup ----------------------------------------------------------------------------------
     def init(self, key: jax.Array, pretrain_goal: bool = True
              ) -> tuple[TrainState, Constants, dict]:
-        """A fresh state, its constants and the set-up info. ``pretrain_goal=False`` (a resume,
-        whose checkpoint brings the trained goal net and its demo-latent bank): the goal net's
-        initial parameters and a zero bank of the bank's shape and dtype, without the
-        pre-training (~40 s per seed from pixels on the H100, 2026-12-22; the vmapped resume
-        paid it once per seed and threw it away)."""
+        """A fresh state, its constants and the set-up info. ``pretrain_goal=False``: the goal
+        net's initial parameters and a zero bank of the bank's shape and dtype, without the
+        pre-training (~40 s per seed from pixels on the H100, 2026-12-22): for a resume, whose
+        checkpoint brings the trained goal net and bank, or for a caller that runs
+        ``pretrain_goal`` itself later (``train`` does, after starting the background compiles
+        on these shapes); the values then equal those of ``pretrain_goal=True``."""
         cfg = self.cfg
-        k_agent, k_goal, k_env, k_train, k_gnet = jax.random.split(key, 5)
+        k_agent, _, k_env, k_train, k_gnet = jax.random.split(key, 5)  # [1]: pretrain_goal's
         d = self.demos
         lengths = np.asarray(d.lengths)
         # The agent's action space (the demos' range, or the env's) from the demo actions.
@@ -221,19 +224,11 @@ class Trainer:
         agent_state = self.agent.init(k_agent, self.policy_obs(example, None))
         info = {}
         goal_params = jax.jit(self.agent.goal_net.init)(k_gnet, example)["params"]  # single frames
-        use_goal = cfg.method == "ac3" and cfg.reward.shaping != "none"
-        demo_obs = {k: jnp.asarray(v) for k, v in d.obs.items()} if use_goal else None
-        if use_goal and not pretrain_goal:  # restored from the checkpoint right after
+        if self.uses_goal:  # the bank's zeros; pretrain_goal (now or later) fills it
+            demo_obs = self.demo_obs()
             like = jax.eval_shape(lambda p: goal.latent_bank(self.goal_apply, p, demo_obs, lengths,
                                                              obs_norm), goal_params)
             bank = jnp.zeros(like.shape, like.dtype)
-        elif use_goal:
-            t0 = time.time()
-            goal_params, hist = goal.pretrain(self.goal_apply, goal_params, demo_obs, lengths,
-                                              cfg.reward, k_goal, normalize=obs_norm)
-            info["goal/pretrain_s"] = time.time() - t0
-            info["goal/loss_first"], info["goal/loss_last"] = hist[0], hist[-1]
-            bank = goal.latent_bank(self.goal_apply, goal_params, demo_obs, lengths, obs_norm)
         else:
             bank = jnp.zeros((1, cfg.network.goal_dim), jnp.float32)
         const = Constants(demos=demo_store, obs_norm=obs_norm, act_norm=act_norm,
@@ -252,7 +247,40 @@ class Trainer:
             iteration=jnp.zeros((), jnp.int32),
             frames=framestack.init(env_state.obs["pixels"], cfg.frame_stack) if self.pixels else None,
         )
+        if self.uses_goal and pretrain_goal:
+            params, bank, info = self.pretrain_goal(key, const.goal_params, const.obs_norm)
+            const = const.replace(goal_params=params, goal_bank=bank)
         return ts, const, info
+
+    @property
+    def uses_goal(self) -> bool:
+        """Whether the run has a goal net to pre-train (AC3 with anchor rewards)."""
+        return self.cfg.method == "ac3" and self.cfg.reward.shaping != "none"
+
+    def demo_obs(self) -> dict[str, jax.Array]:
+        """The demo observations on the device, put there once (pixel demos: ~0.3 GB)."""
+        if self._demo_obs is None:
+            # concrete even when first called inside a trace (jax.eval_shape(trainer.init), as
+            # experiments/notebooks/qdiag.py does): a cached tracer would leak into later calls
+            with jax.ensure_compile_time_eval():
+                self._demo_obs = {k: jnp.asarray(v) for k, v in self.demos.obs.items()}
+        return self._demo_obs
+
+    def pretrain_goal(self, key: jax.Array, goal_params: Any, obs_norm: ObsNorm
+                      ) -> tuple[Any, jax.Array, dict]:
+        """The goal net's triplet pre-training from ``goal_params`` (the initial parameters
+        ``init`` made with this ``key``, the run's init key) and the frozen demo-latent bank of
+        the trained net; returns (parameters, bank, set-up info). The same values as
+        ``init(key)`` computes: the pre-training key is the one ``init`` splits off."""
+        k_goal = jax.random.split(key, 5)[1]
+        lengths = np.asarray(self.demos.lengths)
+        t0 = time.time()
+        params, hist = goal.pretrain(self.goal_apply, goal_params, self.demo_obs(), lengths,
+                                     self.cfg.reward, k_goal, normalize=obs_norm)
+        info = {"goal/pretrain_s": time.time() - t0,
+                "goal/loss_first": hist[0], "goal/loss_last": hist[-1]}
+        bank = goal.latent_bank(self.goal_apply, params, self.demo_obs(), lengths, obs_norm)
+        return params, bank, info
 
     def policy_obs(self, obs, frames):
         """What the actor and critics see: pixel frames stacked on the channel axis
@@ -452,8 +480,13 @@ class Trainer:
         of another sharding or layout, counts too)."""
         return self._iteration._cache_size()
 
+    @staticmethod
+    def eval_args(ts: TrainState, const: Constants, key: jax.Array) -> tuple:
+        """The arguments of ``evaluator`` (and of the vmapped one, for stacked states)."""
+        return (ts.agent.actor, const.obs_norm, key, const.act_norm)
+
     def evaluate(self, ts: TrainState, const: Constants, key: jax.Array) -> dict:
-        m = self.evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm)
+        m = self.evaluator(*self.eval_args(ts, const, key))
         if self.ascent_evaluator is not None:
             m = m | self.ascent_evaluator(ts.agent.actor, const.obs_norm, key, const.act_norm,
                                           self.agent.critic_view(ts.agent),
@@ -483,14 +516,19 @@ class Trainer:
         """Executables compiled for the vmapped iteration (0 before its first call)."""
         return 0 if self._vmapped is None else self._vmapped._cache_size()
 
-    def vmapped_evaluate(self, ts: TrainState, const: Constants, keys: jax.Array) -> dict:
-        """``evaluate`` of S stacked seeds, ``keys`` [S, 2]; metrics [S]."""
+    def vmapped_eval_jit(self):
+        """The jitted vmapped evaluator (built on first use; with ``eval_ascent_steps`` its
+        ascent twin too)."""
         if self._vmapped_eval is None:
             self._vmapped_eval = jax.jit(jax.vmap(self.evaluator))
             if self.ascent_evaluator is not None:  # η shared by the seeds
                 self._vmapped_ascent_eval = jax.jit(jax.vmap(self.ascent_evaluator,
                                                              in_axes=(0, 0, 0, 0, 0, None)))
-        m = self._vmapped_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm)
+        return self._vmapped_eval
+
+    def vmapped_evaluate(self, ts: TrainState, const: Constants, keys: jax.Array) -> dict:
+        """``evaluate`` of S stacked seeds, ``keys`` [S, 2]; metrics [S]."""
+        m = self.vmapped_eval_jit()(*self.eval_args(ts, const, keys))
         if self.ascent_evaluator is not None:
             m = m | self._vmapped_ascent_eval(ts.agent.actor, const.obs_norm, keys, const.act_norm,
                                               jax.vmap(self.agent.critic_view)(ts.agent),
@@ -701,27 +739,46 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
     t0 = time.time()
     clock = StartupClock()
     resuming = cfg.resume and run.latest_step() is not None
-    ts, const, info = trainer.init(k_init, pretrain_goal=not resuming)
+    # The goal net is pre-trained only after the background compiles have started: they need
+    # only the shapes, which the initial goal parameters and the zero bank already have.
+    ts, const, info = trainer.init(k_init, pretrain_goal=False)
     clock.mark("init")
     if resuming:
         ts, const = run.restore((ts, const), log)
         clock.mark("restore")
     else:
         run.refuse_overwrite()
-    run.open(info)
 
     per_iter = per_iteration(cfg)
     step = progress_step(cfg, int(ts.env_steps), int(ts.agent.updates))
     next_eval, next_ckpt, next_log, bar = start_schedules(cfg, step)
+
+    def eval_key(step):
+        return jax.random.fold_in(k_eval, step)
+
+    pre = pre_eval = None
+    if cfg.precompile:
+        pre = precompile_async(trainer._iteration, (ts, const, None), log)
+        if step == 0:
+            pre_eval = precompile_async(trainer.evaluator, trainer.eval_args(ts, const, eval_key(0)),
+                                        log, name="precompile-eval")
+    if trainer.uses_goal and not resuming:
+        params, bank, ginfo = trainer.pretrain_goal(k_init, const.goal_params, const.obs_norm)
+        const = const.replace(goal_params=params, goal_bank=bank)
+        info.update(ginfo)
+        del params, bank
+        clock.mark("goal pre-training")
+    run.open(info)
     t_log, step_log, upd_log = time.time(), step, int(ts.agent.updates)
 
     def do_eval(ts, step):
-        ke = jax.random.fold_in(k_eval, step)
-        m = to_python(trainer.evaluate(ts, const, ke))
+        m = to_python(trainer.evaluate(ts, const, eval_key(step)))
         return run.log_eval(step, m, time.time() - t0)
 
-    pre = precompile_async(trainer._iteration, (ts, const, None), log) if cfg.precompile else None
     if step == 0:
+        if pre_eval is not None:
+            pre_eval.join()
+            clock.mark("eval compile wait")
         do_eval(ts, 0)
         clock.mark("step-0 eval")
     if pre is not None:

@@ -87,7 +87,7 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path, monkeypatch):
     train(cfg_a, mk, demos, log=logs_a.append)
     startup = [l for l in logs_a if l.startswith("start-up: ")]
     assert len(startup) == 1 and [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
-        "init", "step-0", "precompile", "first"], startup
+        "init", "goal", "eval", "step-0", "precompile", "first"], startup
     run_a = Path(cfg_a.run_dir)
     steps = sorted(int(p.name) for p in (run_a / "checkpoints").iterdir() if p.name.isdigit())
     assert steps[-1] == 48 and 32 in steps
@@ -280,20 +280,30 @@ def test_max_wall_s_stops_early_with_eval_and_checkpoint(probe, tmp_path):
 
 
 def test_iteration_precompiled_in_background_compiles_once(probe, tmp_path, caplog):
-    """precompile (default on): the iteration is compiled once, by the background thread while
-    the first evaluation runs, and the loop's calls reuse it (no second trace or compile);
-    the results equal a run without it (the bit-for-bit resume test runs with it too)."""
+    """precompile (default on): the iteration and the evaluator are compiled once each, by
+    background threads started before the goal-net pre-training (whose parameters and bank
+    then replace the placeholders of the same shapes), and the loop's calls reuse them (no
+    second trace or compile); the results equal a run without it (the bit-for-bit resume test
+    runs with it too)."""
     env, mk, demos = probe
     # shapes no other test compiles, so no in-memory cache entry can stand in for the compile
-    kw = dict(total_env_steps=30, updates_per_iter=3, env_steps_per_iter=5, num_envs=3)
+    kw = dict(total_env_steps=30, updates_per_iter=3, env_steps_per_iter=5, num_envs=3,
+              eval_episodes=3)
+    logs = []
     jax.config.update("jax_log_compiles", True)
     try:
         with caplog.at_level("WARNING"):
-            on = train(tiny_config(tmp_path / "on", **kw), mk, demos, log=lambda s: None)
+            on = train(tiny_config(tmp_path / "on", **kw), mk, demos, log=logs.append)
     finally:
         jax.config.update("jax_log_compiles", False)
-    compiles = [r for r in caplog.records if "Compiling jit(_iteration_impl)" in r.getMessage()]
-    assert [r.threadName for r in compiles] == ["precompile"]
+    msgs = [(r.threadName, r.getMessage()) for r in caplog.records]
+    assert [t for t, m in msgs if "Compiling jit(_iteration_impl)" in m] == ["precompile"]
+    assert [t for t, m in msgs if "Compiling jit(run)" in m] == ["precompile-eval"]
+    # the goal net was pre-trained (its epoch program compiled) in the main thread, once
+    assert [t for t, m in msgs if "Compiling jit(epoch)" in m] == ["MainThread"]
+    startup = [l for l in logs if l.startswith("start-up: ")]
+    assert [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
+        "init", "goal", "eval", "step-0", "precompile", "first"], startup
     assert (on["retraces"], on["compiles"]) == (1, 1)
     off = train(tiny_config(tmp_path / "off", precompile=False, **kw), mk, demos, log=lambda s: None)
     for k in ("env_steps", "updates", "final_success_rate", "success_last3_mean"):
@@ -304,6 +314,67 @@ def test_iteration_precompiled_in_background_compiles_once(probe, tmp_path, capl
                  if not (k.startswith("time/") or k.endswith("_s"))} for l in lines]
 
     assert strip(rows[0]) == strip(rows[1])
+
+
+def test_goal_pretraining_after_init_equals_init_with_it(probe, tmp_path):
+    """``init(key, pretrain_goal=False)`` then ``pretrain_goal(key, ...)`` (train's order, so
+    that the compiles start before the pre-training) gives the goal parameters and bank of
+    ``init(key)``, with the placeholders' shapes and dtypes; the rest of the state is equal."""
+    env, mk, demos = probe
+    tr = Trainer(tiny_config(tmp_path), mk, demos)
+    key = jax.random.PRNGKey(3)
+    # traced first (as a notebook's eval_shape would): the demo frames cached by it stay
+    # concrete, so the calls below do not meet a leaked tracer
+    jax.eval_shape(lambda k: tr.init(k, pretrain_goal=False), key)
+    assert all(isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer)
+               for v in tr.demo_obs().values())
+    ts_a, const_a, info_a = tr.init(key)
+    ts_b, const_b, info_b = tr.init(key, pretrain_goal=False)
+    assert info_b == {} and set(info_a) == {"goal/pretrain_s", "goal/loss_first", "goal/loss_last"}
+    assert not np.any(np.asarray(const_b.goal_bank))  # the placeholder bank
+    for x, y in zip(jax.tree.leaves(const_a.goal_params) + [const_a.goal_bank],
+                    jax.tree.leaves(const_b.goal_params) + [const_b.goal_bank]):
+        assert (x.shape, x.dtype) == (y.shape, y.dtype)
+    params, bank, info = tr.pretrain_goal(key, const_b.goal_params, const_b.obs_norm)
+    assert info["goal/loss_first"] == info_a["goal/loss_first"]
+    assert info["goal/loss_last"] == info_a["goal/loss_last"]
+    np.testing.assert_array_equal(np.asarray(bank), np.asarray(const_a.goal_bank))
+    assert np.any(np.asarray(bank))
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(const_a.goal_params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    rest = lambda ts, c: jax.tree.leaves((ts, c.replace(goal_params=None, goal_bank=None)))
+    for x, y in zip(rest(ts_a, const_a), rest(ts_b, const_b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_vmapped_seeds_pretrain_goal_nets_as_single_runs(probe, tmp_path):
+    """With anchor rewards on, the vmapped program pre-trains each seed's goal net after its
+    background compiles have started, as train() does: each seed's goal parameters, bank and
+    logged rows equal its single run's; the start-up line names the phase."""
+    from ac3_jax.multiseed import train_seeds
+
+    env, mk, demos = probe
+    cfg = tiny_config(tmp_path, total_env_steps=16, checkpoint_every=16)
+    singles = [train(dataclasses.replace(cfg, seed=s, run_dir=str(tmp_path / "one" / f"s{s}")),
+                     mk, demos, log=lambda m: None) for s in (0, 1)]
+    logs = []
+    sums = train_seeds(dataclasses.replace(cfg, run_dir=str(tmp_path / "vm" / "s{seed}")), [0, 1],
+                       mk, demos, log=logs.append)
+    startup = [l for l in logs if l.startswith("start-up: ")]
+    assert [p.rsplit(" ", 2)[0] for p in startup[0][10:].rsplit(" (total ", 1)[0].split(", ")] == [
+        "init", "stack", "goal pre-training", "eval compile wait", "step-0 eval",
+        "precompile wait", "first iteration"], startup
+    target = Trainer(cfg, mk, demos).init(jax.random.PRNGKey(0), pretrain_goal=False)[:2]
+    for s in (0, 1):
+        assert sums[s]["compiles"] == 1 and sums[s]["success_last3_mean"] == singles[s]["success_last3_mean"]
+        (_, c1), _ = Checkpointer(tmp_path / "one" / f"s{s}" / "checkpoints").restore(target, 16)
+        (_, c2), _ = Checkpointer(tmp_path / "vm" / f"s{s}" / "checkpoints").restore(target, 16)
+        assert np.any(np.asarray(c1.goal_bank))
+        for x, y in zip(jax.tree.leaves((c1.goal_params, c1.goal_bank)),
+                        jax.tree.leaves((c2.goal_params, c2.goal_bank))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # per seed, unvmapped
+        setup = [(tmp_path / d / f"s{s}" / "setup.csv").read_text() for d in ("one", "vm")]
+        assert "goal/loss_last" in setup[0] and "goal/loss_last" in setup[1]
 
 
 def _success_batch_trainer(probe, tmp_path, iterations):
