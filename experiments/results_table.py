@@ -4,7 +4,9 @@
   python experiments/results_table.py --readme experiments/results/main experiments/results/nC
 
 Prints one table per grid (task, method, success mean ± std over seeds, env steps, wall-clock,
-card), each followed by the command that regenerates that grid. ``--readme`` also replaces the
+card), each followed by the command that regenerates that grid (and, for runs made over several
+trainer calls, each call's ``max_wall_s`` from the run markers: the command, then ``--extend``
+per further call). ``--readme`` also replaces the
 block between ``<!-- results:begin -->`` and ``<!-- results:end -->`` in README.md (``--readme-path
 PATH`` for another file; the markers are added in a "## Results" section at the end if missing),
 with the command that regenerates the block itself under it. Arguments may be summary files or
@@ -113,7 +115,36 @@ def table(summary: dict, source: Path) -> str:
     if cmds:
         lines += ["", "Regenerate (finished runs are skipped; `--force` retrains):", ""]
         lines += [f"    {c}" for c in cmds]
+        walls = attempt_walls(source.parent)
+        if len(walls) > 1:
+            lines += ["", f"These runs took {len(walls)} attempts (trainer calls, e.g. one per "
+                      "device call), each ended by its `max_wall_s` or the call's deadline and the "
+                      "next resumed from the checkpoint: "
+                      f"the command with `--set max_wall_s={walls[0]}`, then "
+                      + ", then ".join(f"`--extend` with `max_wall_s={w}`" for w in walls[1:])
+                      + ". Without a limit per call, drop `max_wall_s` and set "
+                      "`total_env_steps` to the table's env steps."]
     return "\n".join(lines)
+
+
+def attempt_walls(grid_dir: Path) -> list[str]:
+    """The ``max_wall_s`` of each attempt (trainer call) of the grid's run with the most
+    attempts, from the run markers (``run.json``) that experiments/run.py writes; "none" for an
+    attempt without one; [] when the folder holds no markers."""
+    best: list[str] = []
+    for marker in sorted(Path(grid_dir).glob("*/run.json")):
+        try:
+            attempts = json.loads(marker.read_text()).get("attempts", [])
+        except (OSError, json.JSONDecodeError):
+            continue
+        walls = []
+        for a in attempts:
+            argv = [str(x) for x in a.get("argv", [])]
+            w = next((argv[i + 1] for i, x in enumerate(argv[:-1]) if x == "--max_wall_s"), "none")
+            walls.append(w)
+        if len(walls) > len(best):
+            best = walls
+    return best
 
 
 def render(paths: list[str | Path], partial: bool = False) -> str:

@@ -107,6 +107,7 @@ def test_results_table_and_readme(grid, tmp_path):
         assert f"| probe_countdown | {e['method']} | {e['success_mean']:.3f} ± {e['success_std']:.3f}" in out
     assert "0 (32 updates)" in out and "| cpu |" in out  # bc: no env steps
     assert res["summary"]["commands"][0] in out
+    assert "attempts (trainer calls" not in out  # one attempt per run: the command is enough
 
     readme = tmp_path / "README.md"
     readme.write_text("# title\n\ntext\n")
@@ -190,6 +191,10 @@ def test_extend_continues_runs_stopped_by_max_wall(tmp_path, grid):
     assert e["env_steps_per_seed"] == [json.loads((r / "summary.json").read_text())["env_steps"]
                                        for r in runs]
     assert first["summary"]["entries"][0]["attempts_per_seed"] == [1, 1]
+    # the README table says how the runs were made: the command, then one --extend per attempt
+    table = xtable.render([g / "summary.json"])
+    assert ("took 2 attempts" in table and "the command with `--set max_wall_s=0.001`, then "
+            "`--extend` with `max_wall_s=0.002`." in table), table
     with pytest.raises(ValueError, match="--extend"):
         xrun.main(argv + ["--extend", "--force"])
     # the module grid's runs ran all their steps: --extend leaves them finished
