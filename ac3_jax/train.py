@@ -766,7 +766,6 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         params, bank, ginfo = trainer.pretrain_goal(k_init, const.goal_params, const.obs_norm)
         const = const.replace(goal_params=params, goal_bank=bank)
         info.update(ginfo)
-        del params, bank
         clock.mark("goal pre-training")
     run.open(info)
     t_log, step_log, upd_log = time.time(), step, int(ts.agent.updates)

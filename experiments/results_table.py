@@ -129,19 +129,19 @@ def table(summary: dict, source: Path) -> str:
 
 def attempt_walls(grid_dir: Path) -> list[str]:
     """The ``max_wall_s`` of each attempt (trainer call) of the grid's run with the most
-    attempts, from the run markers (``run.json``) that experiments/run.py writes; "none" for an
+    attempts, from the run markers experiments/run.py writes (``read_marker``); "none" for an
     attempt without one; [] when the folder holds no markers."""
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from experiments.run import MARKER, read_marker
+
     best: list[str] = []
-    for marker in sorted(Path(grid_dir).glob("*/run.json")):
-        try:
-            attempts = json.loads(marker.read_text()).get("attempts", [])
-        except (OSError, json.JSONDecodeError):
-            continue
+    for marker in sorted(Path(grid_dir).glob(f"*/{MARKER}")):
         walls = []
-        for a in attempts:
+        for a in read_marker(marker.parent).get("attempts", []):
             argv = [str(x) for x in a.get("argv", [])]
-            w = next((argv[i + 1] for i, x in enumerate(argv[:-1]) if x == "--max_wall_s"), "none")
-            walls.append(w)
+            walls.append(next((argv[i + 1] for i, x in enumerate(argv[:-1]) if x == "--max_wall_s"),
+                              "none"))
         if len(walls) > len(best):
             best = walls
     return best
