@@ -86,6 +86,10 @@ def test_run_grid_packs_continues_and_reuses_compile_cache(tmp_path):
     # grid.log keeps both calls' logs, each after its header line
     log = (root / "long" / "grid.log").read_text()
     assert log.count("== ") == 2 and log.index("-- --tasks") < log.rindex("--extend")
+    # each call lists the large programs it added to the cache: the iteration only the first
+    first, second = log.split("\n== ")
+    added = [part.split("added by this call")[1].split("diagnostics done")[0] for part in (first, second)]
+    assert "jit__iteration_impl" in added[0] and "jit__iteration_impl" not in added[1], added
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")

@@ -77,6 +77,7 @@ pack() {
 }
 trap pack EXIT
 
+before=$(mktemp); ls "$cache" | sort > "$before"  # the cache's entries before this call (below)
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 20 > "$grid/nvidia_smi.csv" 2>&1 &
 smi=$!
 t0=$(date +%s)
@@ -84,6 +85,15 @@ echo "== $(date -u +%FT%TZ) run_grid.sh $name $train_deadline $diag_deadline -- 
 timeout --kill-after=20 "$train_deadline" python -m experiments.run --name "$name" --out-root "$root" --compile-cache "$cache" "$@" >> "$grid/grid.log" 2>&1
 echo "grid exit $? after $(( $(date +%s) - t0 )) s" | tee -a "$grid/grid.log"
 kill $smi 2>/dev/null
+# Which programs this call added to the compile cache: a resumed call that lists its iteration
+# here (jit__iteration_impl / jit__vmapped_impl) missed the entry the earlier call wrote. Asked
+# because on the H100 (2026-12-22, pixjoint_t) a resumed pixel call on the warm machine still
+# waited 80 s for its iteration's compile, where on the CPU the resume hits the cache.
+{ echo "compile cache: $(ls "$cache" | wc -l) entries, $(du -sh "$cache" | cut -f1); added by this call (> 200 kB):"
+  ls "$cache" | sort | comm -13 "$before" - | while read -r f; do
+    s=$(stat -c %s "$cache/$f"); [ "$s" -gt 204800 ] && echo "  ${f%%-*} $s B"
+  done
+} >> "$grid/grid.log" 2>&1
 
 t1=$(date +%s)
 for run in "$grid"/*/; do
