@@ -232,8 +232,9 @@ class TrainConfig:
     many seconds (0: no limit); it then evaluates, checkpoints and writes its summary
     (``stopped_early: true``) as at the end. A resumed attempt gets the budget afresh."""
     precompile: bool = True
-    """Compile the training iteration in a background thread while the first evaluation runs,
-    so the two compiles overlap (``ac3_jax.train.precompile_async``)."""
+    """Lower the evaluator and the training iteration at start-up (in that order, the same for
+    a fresh and a resumed run, so a resume finds the persistent cache's entries) and compile
+    each in a background thread while the goal nets pre-train (``ac3_jax.train.precompile_async``)."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (rows = buffer_size // num_envs per env)."""
     num_demos: int = 10

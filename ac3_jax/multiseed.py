@@ -228,12 +228,12 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
         return jnp.stack([jax.random.fold_in(k, step) for k in k_evals])
 
     pre = pre_eval = None
-    if cfg.precompile:
-        pre = precompile_async(trainer.vmapped_jit(), (ts, const, hyper), log)
-        if step == 0:
-            pre_eval = precompile_async(trainer.vmapped_eval_jit(),
-                                        trainer.eval_args(ts, const, eval_keys(0)), log,
-                                        name="precompile-eval")
+    if cfg.precompile:  # in train()'s order: the evaluator, then the iteration
+        pre_eval, pre = precompile_async(
+            [("precompile-eval", trainer.vmapped_eval_jit(),
+              trainer.eval_args(ts, const, eval_keys(step))),
+             ("precompile", trainer.vmapped_jit(), (ts, const, hyper))], log)
+        clock.mark("lower")  # tracing both programs, in this thread (their compiles run on)
     if goal_inits:  # one seed after another, each as train() would
         params, banks = [], []
         for info, (k_init, _), (p0, norm) in zip(infos, keys, goal_inits):
@@ -256,10 +256,10 @@ def train_members(cfgs: list[TrainConfig], make_batch_env: Callable[[int], Any],
         for run, m in zip(runs, per_seed(trainer.vmapped_evaluate(ts, const, eval_keys(step)))):
             run.log_eval(step, m, time.time() - t0)
 
+    if pre_eval is not None:
+        pre_eval.join()
+        clock.mark("eval compile wait")
     if step == 0:
-        if pre_eval is not None:
-            pre_eval.join()
-            clock.mark("eval compile wait")
         do_eval(ts, 0)
         clock.mark("step-0 eval")
     if pre is not None:

@@ -49,25 +49,45 @@ class DemoArrays:
     terminated: Any
 
 
-def precompile_async(jitted: Any, args: tuple, log: Callable[[str], None] = print,
-                     name: str = "precompile") -> threading.Thread:
-    """Compile ``jitted`` for ``args`` in a background thread while the caller goes on (e.g.
-    with the first evaluation, whose compile then overlaps this one); join the thread before
-    the first call (``train`` starts the iteration's and the step-0 evaluation's compiles
-    before the goal-net pre-training). JAX keeps both the trace of ``lower`` and the executable of ``compile`` in
-    its in-memory caches, so the call neither traces nor compiles again (checked on CPU with
-    ``JAX_LOG_COMPILES=1``: one trace and one compile of the iteration; ``Trainer.trace_count``
-    and ``compile_count`` stay 1). A failure here is only logged: the call then compiles as it
-    would have."""
-    def work():
-        try:
-            jitted.lower(*args).compile()
-        except Exception as e:  # noqa: BLE001
-            log(f"background compile failed ({type(e).__name__}: {e}); the first call compiles")
+def precompile_async(jobs: list[tuple[str, Any, tuple]], log: Callable[[str], None] = print
+                     ) -> list[threading.Thread]:
+    """Lower each ``(name, jitted, args)`` of ``jobs`` in order in the calling thread and
+    compile it, as soon as it is lowered, in a background thread named ``name`` while the
+    caller goes on (e.g. with the goal-net pre-training); join a thread before the first call
+    of its program. JAX keeps the
+    trace of ``lower`` and the executable of ``compile`` in its in-memory caches, so the call
+    neither traces nor compiles again (checked on CPU with ``JAX_LOG_COMPILES=1``; the
+    trainer's ``trace_count`` and ``compile_count`` stay 1).
 
-    th = threading.Thread(target=work, name=name, daemon=True)
-    th.start()
-    return th
+    Why lower here, in a fixed order, and not in the threads: the lowered module, and with it
+    the persistent compilation cache's key, depends on what this process traced before
+    (sub-programs that jax.numpy caches are shared between call sites or emitted once per
+    site). A resumed run must lower the same modules as the fresh run that wrote the cache,
+    so both lower the evaluator and then the iteration, right after init, with nothing traced
+    in between; lowering in threads raced the goal pre-training's trace. Seen on the CPU
+    (saucepan smoke, 2026-12-22): the resumed call's evaluator missed the cache entry of the
+    fresh call's (one more `jit_run` entry), and lowered in this order it hits. On the H100 a
+    resumed pixel call waited 80 s for an iteration the warm machine had compiled before (the
+    same cause is likely; not yet checked there). A failure here is only logged: the call then
+    compiles as it would have."""
+    def work(lo, name):
+        try:
+            lo.compile()
+        except Exception as e:  # noqa: BLE001
+            log(f"background compile of {name} failed ({type(e).__name__}: {e}); the first call compiles")
+
+    threads: list[threading.Thread | None] = []
+    for name, jitted, args in jobs:  # each compile starts as soon as its program is lowered
+        try:
+            lo = jitted.lower(*args)
+        except Exception as e:  # noqa: BLE001
+            log(f"background compile of {name} failed ({type(e).__name__}: {e}); the first call compiles")
+            threads.append(None)
+            continue
+        th = threading.Thread(target=work, args=(lo, name), name=name, daemon=True)
+        th.start()
+        threads.append(th)
+    return threads  # one per job, None where the lowering failed
 
 
 class StartupClock:
@@ -757,11 +777,11 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         return jax.random.fold_in(k_eval, step)
 
     pre = pre_eval = None
-    if cfg.precompile:
-        pre = precompile_async(trainer._iteration, (ts, const, None), log)
-        if step == 0:
-            pre_eval = precompile_async(trainer.evaluator, trainer.eval_args(ts, const, eval_key(0)),
-                                        log, name="precompile-eval")
+    if cfg.precompile:  # the evaluator too when resuming: its first evaluation comes later
+        pre_eval, pre = precompile_async(
+            [("precompile-eval", trainer.evaluator, trainer.eval_args(ts, const, eval_key(step))),
+             ("precompile", trainer._iteration, (ts, const, None))], log)
+        clock.mark("lower")  # tracing both programs, in this thread (their compiles run on)
     if trainer.uses_goal and not resuming:
         params, bank, ginfo = trainer.pretrain_goal(k_init, const.goal_params, const.obs_norm)
         const = const.replace(goal_params=params, goal_bank=bank)
@@ -774,10 +794,10 @@ def train(cfg: TrainConfig, make_batch_env: Callable[[int], Any], demos: DemoArr
         m = to_python(trainer.evaluate(ts, const, eval_key(step)))
         return run.log_eval(step, m, time.time() - t0)
 
+    if pre_eval is not None:
+        pre_eval.join()
+        clock.mark("eval compile wait")
     if step == 0:
-        if pre_eval is not None:
-            pre_eval.join()
-            clock.mark("eval compile wait")
         do_eval(ts, 0)
         clock.mark("step-0 eval")
     if pre is not None:

@@ -225,7 +225,8 @@ def test_vmapped_resume_continues_and_refuses_mismatch(setup, vmapped, tmp_path,
     logs = []
     sums = train_seeds(dataclasses.replace(base, resume=True), [0, 1], mk, demos, log=logs.append)
     assert sum("resumed from" in l and "at step 16" in l for l in logs) == 2
-    _assert_startup_line(logs, ("init", "restore", "stack", "precompile wait", "first iteration"))
+    _assert_startup_line(logs, ("init", "restore", "stack", "lower", "eval compile wait",
+                                "precompile wait", "first iteration"))
     for s, (a, b) in enumerate(zip(v_sums, sums)):
         assert (b["seed"], b["env_steps"], b["updates"], b["vmapped_seeds"]) == (s, 32, 16, 2)
         assert b["retraces"] == 1 and b["compiles"] == 1  # restored inputs: still one executable

@@ -87,7 +87,7 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path, monkeypatch):
     train(cfg_a, mk, demos, log=logs_a.append)
     startup = [l for l in logs_a if l.startswith("start-up: ")]
     assert len(startup) == 1 and [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
-        "init", "goal", "eval", "step-0", "precompile", "first"], startup
+        "init", "lower", "goal", "eval", "step-0", "precompile", "first"], startup
     run_a = Path(cfg_a.run_dir)
     steps = sorted(int(p.name) for p in (run_a / "checkpoints").iterdir() if p.name.isdigit())
     assert steps[-1] == 48 and 32 in steps
@@ -103,7 +103,7 @@ def test_checkpoint_resume_bit_for_bit(probe, tmp_path, monkeypatch):
     # one start-up line: a resumed run restores and runs no step-0 evaluation
     startup = [l for l in logs_b if l.startswith("start-up: ")]
     assert len(startup) == 1 and [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
-        "init", "restore", "precompile", "first"], startup
+        "init", "restore", "lower", "eval", "precompile", "first"], startup
     # The log is continued, not duplicated, and the summary still sees the earlier evaluations.
     rows = [json.loads(l) for l in (run_b / "metrics.jsonl").read_text().splitlines()]
     keys = [(r["kind"], r["step"]) for r in rows]
@@ -297,13 +297,19 @@ def test_iteration_precompiled_in_background_compiles_once(probe, tmp_path, capl
     finally:
         jax.config.update("jax_log_compiles", False)
     msgs = [(r.threadName, r.getMessage()) for r in caplog.records]
-    assert [t for t, m in msgs if "Compiling jit(_iteration_impl)" in m] == ["precompile"]
-    assert [t for t, m in msgs if "Compiling jit(run)" in m] == ["precompile-eval"]
+    # lowered ("Compiling ...") once each in the main thread, the evaluator first and both
+    # before the goal net's epoch; compiled by XLA once each, in their background threads
+    lowered = [m.split(" ")[1] for t, m in msgs if m.startswith("Compiling jit(")
+               and t == "MainThread" and m.split(" ")[1] in ("jit(run)", "jit(_iteration_impl)", "jit(epoch)")]
+    assert lowered == ["jit(run)", "jit(_iteration_impl)", "jit(epoch)"], lowered
+    assert [t for t, m in msgs if m.startswith("Compiling jit(") and t != "MainThread"] == []
+    assert [t for t, m in msgs if "XLA compilation of jit(_iteration_impl)" in m] == ["precompile"]
+    assert [t for t, m in msgs if "XLA compilation of jit(run)" in m] == ["precompile-eval"]
     # the goal net was pre-trained (its epoch program compiled) in the main thread, once
-    assert [t for t, m in msgs if "Compiling jit(epoch)" in m] == ["MainThread"]
+    assert [t for t, m in msgs if "XLA compilation of jit(epoch)" in m] == ["MainThread"]
     startup = [l for l in logs if l.startswith("start-up: ")]
     assert [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
-        "init", "goal", "eval", "step-0", "precompile", "first"], startup
+        "init", "lower", "goal", "eval", "step-0", "precompile", "first"], startup
     assert (on["retraces"], on["compiles"]) == (1, 1)
     off = train(tiny_config(tmp_path / "off", precompile=False, **kw), mk, demos, log=lambda s: None)
     for k in ("env_steps", "updates", "final_success_rate", "success_last3_mean"):
@@ -362,7 +368,7 @@ def test_vmapped_seeds_pretrain_goal_nets_as_single_runs(probe, tmp_path):
                        mk, demos, log=logs.append)
     startup = [l for l in logs if l.startswith("start-up: ")]
     assert [p.rsplit(" ", 2)[0] for p in startup[0][10:].rsplit(" (total ", 1)[0].split(", ")] == [
-        "init", "stack", "goal pre-training", "eval compile wait", "step-0 eval",
+        "init", "stack", "lower", "goal pre-training", "eval compile wait", "step-0 eval",
         "precompile wait", "first iteration"], startup
     target = Trainer(cfg, mk, demos).init(jax.random.PRNGKey(0), pretrain_goal=False)[:2]
     for s in (0, 1):

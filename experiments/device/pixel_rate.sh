@@ -2,17 +2,20 @@
 # One device call for the pixel update's cost (issue 4/5: AC3 from pixels trained at ~24
 # updates/s, ≈ 40 ms per update, on an H200 in results/pix_2026-12-16): each piece of the update
 # with the paper_pixels encoder on synthetic images (encoder forward/backward, RandomShift, the
-# actor and critic passes), for the vmapped and the per-camera-loop conv towers, and the whole
-# update with one shared encoder (network.encoder_sharing=critic); then the trainer's own pixel
-# update (frame-stack gathers and augmentation included), separate and shared encoders. Needs
+# actor and critic passes), for the paper_pixels default (network.encoder_sharing=joint), the
+# same with the per-camera-loop conv towers, and the TD-only shared encoder (critic); then the
+# trainer's own pixel update (frame-stack gathers and augmentation included), joint against
+# critic. Why (2026-12-22): pixel AC3 with joint trained ≈ 16 updates/s per seed with 3 seeds
+# vmapped on the H100, pixel BC ≈ 40-48 (results/pixjoint_t_2026-12-22, pixbc15_2026-12-22),
+# and that rate caps a session's pixel AC3 at ≈ 18k steps. Needs
 # demos/saucepan_to_hob-2e435d9a.npz in the snapshot for step 2.
 # Usage (on the device, after the PREFIX line): experiments/device/pixel_rate.sh
 set -u
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
-v1="bfloat16:fused:network.encoder_sharing=separate"
-v2="bfloat16:fused:network.encoder_sharing=separate,network.view_towers=loop"
+v1="bfloat16:fused:network.encoder_sharing=joint"
+v2="bfloat16:fused:network.encoder_sharing=joint,network.view_towers=loop"
 v3="bfloat16:fused:network.encoder_sharing=critic"
 timeout "${AC3_T1:-240}" python3 experiments/bench/update_breakdown.py --obs pixels --reps 20 \
   --variants "$v1" "$v2" "$v3" --out "$OUT/update_breakdown_pixels.json"
