@@ -50,7 +50,7 @@ class DemoArrays:
 
 
 def precompile_async(jobs: list[tuple[str, Any, tuple]], log: Callable[[str], None] = print
-                     ) -> list[threading.Thread]:
+                     ) -> list[threading.Thread | None]:
     """Lower each ``(name, jitted, args)`` of ``jobs`` in order in the calling thread and
     compile it, as soon as it is lowered, in a background thread named ``name`` while the
     caller goes on (e.g. with the goal-net pre-training); join a thread before the first call
