@@ -54,9 +54,8 @@ def precompile_async(jobs: list[tuple[str, Any, tuple]], log: Callable[[str], No
     """Lower each ``(name, jitted, args)`` of ``jobs`` in order in the calling thread and
     compile it, as soon as it is lowered, in a background thread named ``name`` while the
     caller goes on (e.g. with the goal-net pre-training); join a thread before the first call
-    of its program. JAX keeps the
-    trace of ``lower`` and the executable of ``compile`` in its in-memory caches, so the call
-    neither traces nor compiles again (checked on CPU with ``JAX_LOG_COMPILES=1``; the
+    of its program. JAX keeps the trace of ``lower`` and the executable of ``compile`` in its
+    in-memory caches, so the call neither traces nor compiles again (checked on CPU with ``JAX_LOG_COMPILES=1``; the
     trainer's ``trace_count`` and ``compile_count`` stay 1).
 
     Why lower here, in a fixed order, and not in the threads: the lowered module, and with it
@@ -92,9 +91,10 @@ def precompile_async(jobs: list[tuple[str, Any, tuple]], log: Callable[[str], No
 
 class StartupClock:
     """Wall-clock of a run's start-up phases, logged once after the first iteration as
-    ``start-up: init 41.0 s, step-0 eval 30.2 s, precompile wait 3.1 s, first iteration 1.2 s
-    (total 75.5 s)``, so that a device call's log says where the time before its first training
-    row went (a pixel call spent ~255 s of its 545 there, 2026-12-22, with no breakdown).
+    ``start-up: init 41.0 s, lower 9.0 s, goal pre-training 30.2 s, eval compile wait 3.1 s,
+    step-0 eval 7.0 s, precompile wait 0.0 s, first iteration 1.2 s (total 91.5 s)``, so that
+    a device call's log says where the time before its first training row went (a pixel call
+    spent ~255 s of its 545 there, 2026-12-22, with no breakdown).
     Marks of one name add up (several runs' inits and restores, one after another)."""
 
     def __init__(self) -> None:

@@ -6,7 +6,7 @@
 # same with the per-camera-loop conv towers, and the TD-only shared encoder (critic); then the
 # trainer's own pixel update (frame-stack gathers and augmentation included), joint against
 # critic. Why (2026-12-22): pixel AC3 with joint trained ≈ 16 updates/s per seed with 3 seeds
-# vmapped on the H100, pixel BC ≈ 40-48 (results/pixjoint_t_2026-12-22, pixbc15_2026-12-22),
+# vmapped on the H100, pixel BC 35-48 (results/pixjoint_t_2026-12-22, pixbc15_2026-12-22),
 # and that rate caps a session's pixel AC3 at ≈ 18k steps. Needs
 # demos/saucepan_to_hob-2e435d9a.npz in the snapshot for step 2.
 # Usage (on the device, after the PREFIX line): experiments/device/pixel_rate.sh

@@ -94,6 +94,7 @@ kill $smi 2>/dev/null
     s=$(stat -c %s "$cache/$f"); [ "$s" -gt 204800 ] && echo "  ${f%%-*} $s B"
   done
 } >> "$grid/grid.log" 2>&1
+rm -f "$before"
 
 t1=$(date +%s)
 for run in "$grid"/*/; do
