@@ -45,9 +45,10 @@ def build(task: str, preset: str, overrides: dict, env_options: dict):
 
 
 def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seeds: int = 1,
-                 hlo_path: str | None = None) -> dict:
+                 hlo_path: str | None = None, profile_dir: str | None = None) -> dict:
     """``seeds`` > 1: that many copies of the state stacked and the scan vmapped over them, as
-    ``--vmap-seeds`` trains (updates_per_s is then per seed)."""
+    ``--vmap-seeds`` trains (updates_per_s is then per seed). ``profile_dir``: one more call of
+    the scan under ``jax.profiler.trace`` there, read out by ``trace_stats`` into ``profile``."""
     def run(ts, const):
         tables = trainer._tables(ts.online, const)
 
@@ -76,6 +77,14 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
         jax.block_until_ready(l)
         times.append(time.perf_counter() - t0)
     best = min(times)
+    prof = None
+    if profile_dir:
+        from experiments.bench.trace_stats import profile_call
+
+        try:  # a trace that cannot be taken (no CUPTI, say) must not cost the row its timing
+            prof, (ts, l) = profile_call(f, (ts, const), n_updates * seeds, profile_dir, hlo)
+        except Exception as e:  # noqa: BLE001
+            prof = {"error": f"{type(e).__name__}: {e}"[:500]}
     # The scan's body is one update: its launches (+ the loop condition's) run one after the
     # other, so time per update / launches is the mean cost of one (experiments/bench/hlo_stats.py).
     # With train.presample_block the largest body is the inner scan's update, without the
@@ -87,7 +96,8 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
             # of them on a side stream (agent.side_streams; hlo_stats counts async-starts' work)
             "side_stream_kernels_per_update": body["side_launches"] if body else None,
             "us_per_kernel": 1e6 * best / n_updates / per_update if per_update else None,
-            "update_body_opcodes": kernels.get("largest_body_opcodes"), "ts": ts}
+            "update_body_opcodes": kernels.get("largest_body_opcodes"),
+            **({"profile": prof} if prof is not None else {}), "ts": ts}
 
 
 VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_joint_pass": ("true", "false"),
@@ -160,6 +170,9 @@ def main():
                     help="> 0: goal-net pre-training of 1 resample x this many epochs (faster set-up)")
     ap.add_argument("--env-options", default="{}", help="JSON dict for envs.make")
     ap.add_argument("--dump-hlo", default="", help="folder for each update scan's optimised HLO text")
+    ap.add_argument("--profile", default="",
+                    help="folder for a jax.profiler trace of each update-only row (one more call of "
+                         "its scan), summarised into the row's 'profile' (experiments/bench/trace_stats.py)")
     ap.add_argument("--out", default=str(ROOT / "experiments/results/train_throughput.json"))
     args = ap.parse_args()
     env_options = json.loads(args.env_options)
@@ -202,7 +215,8 @@ def main():
                 hlo_path = None
                 if args.dump_hlo:
                     hlo_path = str(Path(args.dump_hlo) / f"update_v{vi}_b{bs}_s{S}.hlo.txt")
-                r = time_updates(tr, ts, const, args.updates, args.repeats, S, hlo_path)
+                prof_dir = str(Path(args.profile) / f"v{vi}_b{bs}_s{S}") if args.profile else None
+                r = time_updates(tr, ts, const, args.updates, args.repeats, S, hlo_path, prof_dir)
                 ts = unstack(r.pop("ts"), 0) if S > 1 else r.pop("ts")
                 row = {"batch_size": bs, "dtype": dtype, "update_order": "fused" if fused else "sequential",
                        "options": {f"{g}.{k}": v for g in ("agent", "network", "train") for k, v in extra[g].items()},

@@ -5,7 +5,8 @@
 # actor and critic passes), for the paper_pixels default (network.encoder_sharing=joint), the
 # same with the per-camera-loop conv towers, and the TD-only shared encoder (critic); then the
 # trainer's own pixel update (frame-stack gathers and augmentation included), joint against
-# critic. Why (2026-12-22): pixel AC3 with joint trained ≈ 16 updates/s per seed with 3 seeds
+# critic, each with a jax.profiler read-out of its update (trace_stats.py, the row's "profile").
+# Why (2026-12-22): pixel AC3 with joint trained ≈ 16 updates/s per seed with 3 seeds
 # vmapped on the H100, pixel BC 35-48 (results/pixjoint_t_2026-12-22, pixbc15_2026-12-22),
 # and that rate caps a session's pixel AC3 at ≈ 18k steps. Needs
 # demos/saucepan_to_hob-2e435d9a.npz in the snapshot for step 2.
@@ -22,6 +23,7 @@ timeout "${AC3_T1:-240}" python3 experiments/bench/update_breakdown.py --obs pix
 echo "update_breakdown rc=$?"
 timeout "${AC3_T2:-240}" python3 experiments/bench/train_throughput.py --preset paper_pixels \
   --env-options '{"image_size": 84, "obs": "pixels"}' --batch-sizes 256 --no-iteration \
-  --updates 20 --repeats 2 --variants "$v1" "$v3" --out "$OUT/train_throughput_pixels.json"
+  --updates 20 --repeats 2 --variants "$v1" "$v3" --profile /tmp/prof_pix \
+  --out "$OUT/train_throughput_pixels.json"
 echo "train_throughput rc=$?"
 ls -la "$OUT"

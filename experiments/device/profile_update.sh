@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Where the update's time goes, measured instead of estimated (issue 3): the update-only bench
+# with --profile, i.e. one more call of each row's 200-update scan under jax.profiler.trace,
+# read out by experiments/bench/trace_stats.py into the row's "profile" (kernels per update,
+# summed kernel time, the time some stream is busy, the idle time between kernels, time by
+# op_name scope and by kernel kind, the host's launch calls). Until 2026-12-24 every statement
+# of where the 3.3 ms go was a launch count from the HLO and a subtraction (NOTES, "Trainer").
+# Rows: the default at batch 256 and 1024, and side streams + split critic pass at 256 (do the
+# side-stream kernels overlap the main stream's at all?). One process for the 256 rows, one for
+# 1024; the traces stay in /tmp (only the JSON comes back).
+# Usage (on the device, after the PREFIX line, inside .snap/): experiments/device/profile_update.sh
+set -u
+: "${OUT:?OUT must name the folder whose files come back}"
+export PYTHONUNBUFFERED=1
+t=${AC3_T1:-200}
+timeout "$t" python3 experiments/bench/train_throughput.py --no-iteration --updates 200 --repeats 3 \
+  --batch-sizes 256 --variants bfloat16:fused \
+  bfloat16:fused:agent.side_streams=true,agent.split_critic_pass=true \
+  --profile /tmp/prof256 --out "$OUT/profile_256.json" > "$OUT/profile_256.log" 2>&1
+echo "profile 256 rc=$? at $SECONDS s"; tail -c 1500 "$OUT/profile_256.log"
+timeout "${AC3_T2:-120}" python3 experiments/bench/train_throughput.py --no-iteration --updates 100 \
+  --repeats 2 --batch-sizes 1024 --variants bfloat16:fused \
+  --profile /tmp/prof1024 --out "$OUT/profile_1024.json" > "$OUT/profile_1024.log" 2>&1
+echo "profile 1024 rc=$? at $SECONDS s"
+ls -la "$OUT"
