@@ -8,6 +8,8 @@ and G(s_d) of every demo state is stored (the bank); online, d(s) = min_d ‖G(s
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Any, Callable
 
 import jax
@@ -34,6 +36,62 @@ _sample_triplets = jax.jit(
                      "negs_per_pos", "other_demo_frac"))
 
 
+@dataclasses.dataclass(frozen=True)
+class ModuleApply:
+    """``goal_apply`` for a flax module, hashed by the module's value (flax modules are
+    dataclasses): trainers with equal goal nets share one program, and the jit cache keeps no
+    trainer alive (a bound method as the static argument would hold its trainer)."""
+
+    module: Any
+
+    def __call__(self, params: Any, obs: Obs) -> jax.Array:
+        return self.module.apply({"params": params}, obs)
+
+
+def _identity(o: Obs) -> Obs:
+    return o
+
+
+# Module level, so that every call with the same shapes and settings (each seed of a vmapped
+# grid, each run of a process) reuses one trace and one executable: built inside ``pretrain``,
+# it was a new function per call and every seed traced, lowered and (on the CPU) compiled it
+# again (2026-12-22: 50.7 / 30.2 / 30.3 s per seed on the H100). ``demo_obs`` and the
+# normaliser are arguments, not closures: captured arrays would be baked into the program as
+# constants (hundreds of MB for pixel demos), and a closure would make the function per call.
+@functools.partial(jax.jit, static_argnames=("goal_apply", "lr", "margin", "goal_batch"))
+def _epoch(p, opt_state, trip, key, demo_obs, normalize, *, goal_apply, lr, margin, goal_batch):
+    """One epoch over the triplets ``trip`` in shuffled minibatches; ``normalize`` is a pytree
+    callable (``agent.ObsNorm``) or None (identity)."""
+    norm = _identity if normalize is None else normalize
+    tx = optax.adamw(lr)
+    q_idx, p_idx, n_idx = trip
+    m = q_idx.shape[0]
+    nb = max(m // goal_batch, 1)
+    bs = min(goal_batch, m)
+    perm = jax.random.permutation(key, m)[: nb * bs].reshape(nb, bs)
+
+    def loss_fn(p, q, pos, neg):
+        z = goal_apply(p, norm(q)), goal_apply(p, norm(pos)), goal_apply(p, norm(neg))
+        return losses.triplet_loss(*z, margin)
+
+    def body(carry, ix):
+        p, o = carry
+        l, g = jax.value_and_grad(loss_fn)(
+            p, gather_states(demo_obs, q_idx[ix]), gather_states(demo_obs, p_idx[ix]),
+            gather_states(demo_obs, n_idx[ix]),
+        )
+        u, o = tx.update(g, o, p)
+        return (optax.apply_updates(p, u), o), l
+
+    (p, opt_state), ls = jax.lax.scan(body, (p, opt_state), perm)
+    return p, opt_state, ls.mean()
+
+
+@functools.partial(jax.jit, static_argnames=("goal_apply",))
+def _bank(params, obs, normalize, *, goal_apply):
+    return goal_apply(params, (_identity if normalize is None else normalize)(obs))
+
+
 def pretrain(
     goal_apply: Callable[[Any, Obs], jax.Array],
     params: Any,
@@ -41,42 +99,17 @@ def pretrain(
     lengths: np.ndarray,
     cfg: RewardConfig,
     key: jax.Array,
-    normalize: Callable[[Obs], Obs] = lambda o: o,
+    normalize: Callable[[Obs], Obs] | None = None,
 ) -> tuple[Any, list[float]]:
     """Trains G on triplets of demo states. ``demo_obs`` holds each demo's states 0..L (the
-    terminal one included); ``lengths`` [D] the number of actions L per demo.
+    terminal one included); ``lengths`` [D] the number of actions L per demo. ``goal_apply``
+    must be hashable and equal across calls (``ModuleApply``, a module-level function) for the
+    epoch's program to be reused; ``normalize`` a pytree callable or None.
     Returns the trained params and the mean loss of each epoch."""
-    tx = optax.adamw(cfg.goal_lr)
-    opt_state = tx.init(params)
+    opt_state = optax.adamw(cfg.goal_lr).init(params)
     state_lengths = jnp.asarray(lengths, jnp.int32) + 1  # states per demo
     max_length = int(np.max(lengths)) + 1
-
-    def loss_fn(p, q, pos, neg):
-        z = goal_apply(p, normalize(q)), goal_apply(p, normalize(pos)), goal_apply(p, normalize(neg))
-        return losses.triplet_loss(*z, cfg.margin)
-
-    # demo_obs is an argument, not a closure: captured arrays would be baked into the program
-    # as constants (hundreds of MB for pixel demos), slowing compilation.
-    @jax.jit
-    def epoch(p, opt_state, trip, key, demo_obs):
-        q_idx, p_idx, n_idx = trip
-        m = q_idx.shape[0]
-        nb = max(m // cfg.goal_batch, 1)
-        bs = min(cfg.goal_batch, m)
-        perm = jax.random.permutation(key, m)[: nb * bs].reshape(nb, bs)
-
-        def body(carry, ix):
-            p, o = carry
-            l, g = jax.value_and_grad(loss_fn)(
-                p, gather_states(demo_obs, q_idx[ix]), gather_states(demo_obs, p_idx[ix]),
-                gather_states(demo_obs, n_idx[ix]),
-            )
-            u, o = tx.update(g, o, p)
-            return (optax.apply_updates(p, u), o), l
-
-        (p, opt_state), ls = jax.lax.scan(body, (p, opt_state), perm)
-        return p, opt_state, ls.mean()
-
+    static = dict(goal_apply=goal_apply, lr=cfg.goal_lr, margin=cfg.margin, goal_batch=cfg.goal_batch)
     history = []
     for _ in range(cfg.goal_resamples):
         key, k_trip = jax.random.split(key)
@@ -86,7 +119,7 @@ def pretrain(
         )
         for _ in range(cfg.goal_epochs):
             key, k_ep = jax.random.split(key)
-            params, opt_state, l = epoch(params, opt_state, trip, k_ep, demo_obs)
+            params, opt_state, l = _epoch(params, opt_state, trip, k_ep, demo_obs, normalize, **static)
             history.append(float(l))
     return params, history
 
@@ -96,10 +129,10 @@ def latent_bank(
     params: Any,
     demo_obs: Obs,
     lengths: np.ndarray,
-    normalize: Callable[[Obs], Obs] = lambda o: o,
+    normalize: Callable[[Obs], Obs] | None = None,
 ) -> jax.Array:
     """G(s_d) for every demo state 0..L of every demo: f32 [Σ(L+1), goal_dim]."""
     idx = np.concatenate(
         [np.stack([np.full(l + 1, d), np.arange(l + 1)], 1) for d, l in enumerate(lengths)]
     ).astype(np.int32)
-    return jax.jit(lambda p, o: goal_apply(p, normalize(o)))(params, gather_states(demo_obs, idx))
+    return _bank(params, gather_states(demo_obs, idx), normalize, goal_apply=goal_apply)

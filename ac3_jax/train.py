@@ -246,8 +246,9 @@ class Trainer:
         goal_params = jax.jit(self.agent.goal_net.init)(k_gnet, example)["params"]  # single frames
         if self.uses_goal:  # the bank's zeros; pretrain_goal (now or later) fills it
             demo_obs = self.demo_obs()
-            like = jax.eval_shape(lambda p: goal.latent_bank(self.goal_apply, p, demo_obs, lengths,
-                                                             obs_norm), goal_params)
+            g_apply = goal.ModuleApply(self.agent.goal_net)
+            like = jax.eval_shape(lambda p: goal.latent_bank(g_apply, p, demo_obs, lengths, obs_norm),
+                                  goal_params)
             bank = jnp.zeros(like.shape, like.dtype)
         else:
             bank = jnp.zeros((1, cfg.network.goal_dim), jnp.float32)
@@ -295,11 +296,12 @@ class Trainer:
         k_goal = jax.random.split(key, 5)[1]
         lengths = np.asarray(self.demos.lengths)
         t0 = time.time()
-        params, hist = goal.pretrain(self.goal_apply, goal_params, self.demo_obs(), lengths,
+        g_apply = goal.ModuleApply(self.agent.goal_net)  # hashed by value: one program for all
+        params, hist = goal.pretrain(g_apply, goal_params, self.demo_obs(), lengths,
                                      self.cfg.reward, k_goal, normalize=obs_norm)
         info = {"goal/pretrain_s": time.time() - t0,
                 "goal/loss_first": hist[0], "goal/loss_last": hist[-1]}
-        bank = goal.latent_bank(self.goal_apply, params, self.demo_obs(), lengths, obs_norm)
+        bank = goal.latent_bank(g_apply, params, self.demo_obs(), lengths, obs_norm)
         return params, bank, info
 
     def policy_obs(self, obs, frames):

@@ -290,6 +290,9 @@ def test_iteration_precompiled_in_background_compiles_once(probe, tmp_path, capl
     kw = dict(total_env_steps=30, updates_per_iter=3, env_steps_per_iter=5, num_envs=3,
               eval_episodes=3)
     logs = []
+    from ac3_jax import goal as goal_mod
+
+    goal_mod._epoch.clear_cache()  # module-level: an earlier test's goal pre-training filled it
     jax.config.update("jax_log_compiles", True)
     try:
         with caplog.at_level("WARNING"):
@@ -300,13 +303,13 @@ def test_iteration_precompiled_in_background_compiles_once(probe, tmp_path, capl
     # lowered ("Compiling ...") once each in the main thread, the evaluator first and both
     # before the goal net's epoch; compiled by XLA once each, in their background threads
     lowered = [m.split(" ")[1] for t, m in msgs if m.startswith("Compiling jit(")
-               and t == "MainThread" and m.split(" ")[1] in ("jit(run)", "jit(_iteration_impl)", "jit(epoch)")]
-    assert lowered == ["jit(run)", "jit(_iteration_impl)", "jit(epoch)"], lowered
+               and t == "MainThread" and m.split(" ")[1] in ("jit(run)", "jit(_iteration_impl)", "jit(_epoch)")]
+    assert lowered == ["jit(run)", "jit(_iteration_impl)", "jit(_epoch)"], lowered
     assert [t for t, m in msgs if m.startswith("Compiling jit(") and t != "MainThread"] == []
     assert [t for t, m in msgs if "XLA compilation of jit(_iteration_impl)" in m] == ["precompile"]
     assert [t for t, m in msgs if "XLA compilation of jit(run)" in m] == ["precompile-eval"]
     # the goal net was pre-trained (its epoch program compiled) in the main thread, once
-    assert [t for t, m in msgs if "XLA compilation of jit(epoch)" in m] == ["MainThread"]
+    assert [t for t, m in msgs if "XLA compilation of jit(_epoch)" in m] == ["MainThread"]
     startup = [l for l in logs if l.startswith("start-up: ")]
     assert [p.split(" ")[0] for p in startup[0][10:].split(", ")] == [
         "init", "lower", "goal", "eval", "step-0", "precompile", "first"], startup
