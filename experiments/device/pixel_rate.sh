@@ -11,6 +11,7 @@
 # and that rate caps a session's pixel AC3 at ≈ 18k steps. Needs
 # demos/saucepan_to_hob-2e435d9a.npz in the snapshot for step 2.
 # Usage (on the device, after the PREFIX line): experiments/device/pixel_rate.sh
+# (AC3_PIECES=0 skips step 1; AC3_T1 / AC3_T2 are the steps' timeouts in s, default 240 each)
 set -u
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1
@@ -18,9 +19,11 @@ mkdir -p "$OUT"
 v1="bfloat16:fused:network.encoder_sharing=joint"
 v2="bfloat16:fused:network.encoder_sharing=joint,network.view_towers=loop"
 v3="bfloat16:fused:network.encoder_sharing=critic"
-timeout "${AC3_T1:-240}" python3 experiments/bench/update_breakdown.py --obs pixels --reps 20 \
-  --variants "$v1" "$v2" "$v3" --out "$OUT/update_breakdown_pixels.json"
-echo "update_breakdown rc=$?"
+if [ "${AC3_PIECES:-1}" = 1 ]; then  # AC3_PIECES=0: only step 2 (the trainer's update, profiled)
+  timeout "${AC3_T1:-240}" python3 experiments/bench/update_breakdown.py --obs pixels --reps 20 \
+    --variants "$v1" "$v2" "$v3" --out "$OUT/update_breakdown_pixels.json"
+  echo "update_breakdown rc=$?"
+fi
 timeout "${AC3_T2:-240}" python3 experiments/bench/train_throughput.py --preset paper_pixels \
   --env-options '{"image_size": 84, "obs": "pixels"}' --batch-sizes 256 --no-iteration \
   --updates 20 --repeats 2 --variants "$v1" "$v3" --profile /tmp/prof_pix \
