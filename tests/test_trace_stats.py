@@ -110,3 +110,32 @@ def test_profile_call_reads_a_cpu_trace(tmp_path):
     assert 0 < s["busy_us"] <= s["span_us"] + 1e-9 and s["busy_us"] <= s["kernel_us"] + 1e-9
     assert s["span_us"] <= s["wall_us_per_update"]
     assert s["unmatched_kernels_per_update"] < s["kernels_per_update"]
+
+
+class _Obj:
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+def test_kernel_events_read_a_gpu_plane():
+    """The shape of a GPU trace: kernels on stream lines of a device plane, named by their HLO
+    instruction through the CUPTI annotation (or an hlo_op stat), derived lines skipped."""
+    ann = "XlaModule:#hlo_module=jit_run,program_id=7#::Thunk:#hlo_op=gemm_fusion_dot.1#"
+    ev = lambda name, s, d, stats: _Obj(name=name, start_ns=s, duration_ns=d, stats=stats)
+    gpu = _Obj(name="/device:GPU:0", lines=[
+        _Obj(name="Stream #14(Compute)", events=[
+            ev("gemm_fusion_dot_1", 100, 50, [("annotation", ann), ("correlation_id", 3)]),
+            ev("loop_tanh_fusion", 160, 20, [("hlo_op", "loop_tanh_fusion"), ("hlo_module", "jit_run")]),
+            ev("cutlass_kernel", 200, 30, []),
+            ev("zero", 240, 0, [("annotation", ann)])]),
+        _Obj(name="XLA Ops", events=[ev("gemm_fusion_dot.1", 100, 50, [("hlo_op", "x")])])])
+    host = _Obj(name="/host:CPU", lines=[_Obj(name="python", events=[ev("cuLaunchKernel", 90, 4, [])])])
+    pd = _Obj(planes=[host, gpu])
+    events, source = T.kernel_events(pd)
+    assert source == "device"
+    assert [(e["hlo_op"], e["hlo_module"]) for e in events] == [
+        ("gemm_fusion_dot.1", "jit_run"), ("loop_tanh_fusion", "jit_run"), ("cutlass_kernel", "")]
+    assert events[0]["line"] == "/device:GPU:0/Stream #14(Compute)"
+    assert [e["hlo_op"] for e in T.kernel_events(pd, module="jit_run")[0]] == [
+        "gemm_fusion_dot.1", "loop_tanh_fusion"]
+    assert T.host_launches(pd) == {"cuLaunchKernel": {"calls": 1, "total_us": 0.004, "us_per_call": 0.004}}

@@ -37,10 +37,17 @@ def latest_xspace(trace_dir: str) -> str:
     return max(files, key=os.path.getmtime)
 
 
+_ANN_OP = re.compile(r"hlo_op=([^,#:]+)")
+_ANN_MODULE = re.compile(r"hlo_module=([^,#:]+)")
+
+
 def kernel_events(pd, module: str | None = None) -> tuple[list[dict], str]:
     """Kernels of ``pd`` (a ``ProfileData``) as dicts {line, name, hlo_op, hlo_module, start_ns,
-    dur_ns}, and where they came from (``"device"`` or ``"host"``). ``module``: keep only events
-    whose ``hlo_module`` contains it (a jitted function's module is ``jit_<name>``)."""
+    dur_ns}, and where they came from (``"device"`` or ``"host"``). On a device plane every
+    event of a stream line counts; its HLO instruction is the ``hlo_op`` stat, else the
+    ``hlo_op=`` of its ``annotation`` stat (what the CUPTI collector attaches: XLA's scoped
+    annotation of the thunk, ``...#hlo_module=jit_run,...#::...#hlo_op=fusion.3#``), else the
+    kernel's own name. ``module``: keep only events whose ``hlo_module`` contains it."""
     out, source = [], "device"
     planes = [p for p in pd.planes if p.name.startswith("/device:")]
     if not planes:  # CPU backend: the thunks on the host's XLA threads
@@ -50,16 +57,26 @@ def kernel_events(pd, module: str | None = None) -> tuple[list[dict], str]:
             if line.name in _DERIVED_LINES:
                 continue
             for e in line.events:
-                stats = dict(e.stats)
-                op = stats.get("hlo_op")
-                if op is None or e.duration_ns <= 0:
+                if e.duration_ns <= 0:
                     continue
-                mod = str(stats.get("hlo_module", ""))
+                stats = {k: (v.decode(errors="replace") if isinstance(v, bytes) else v)
+                         for k, v in e.stats}
+                op, mod = stats.get("hlo_op"), stats.get("hlo_module")
+                ann = str(stats.get("annotation", stats.get("kernel_annotation", "")))
+                if op is None and ann:
+                    m = _ANN_OP.findall(ann)
+                    op = m[-1] if m else None  # the innermost annotation names the thunk
+                if mod is None and ann:
+                    m = _ANN_MODULE.search(ann)
+                    mod = m.group(1) if m else None
+                if op is None and source == "host":
+                    continue  # host threads: only XLA's thunks are kernels
+                mod = str(mod or "")
                 if module is not None and module not in mod:
                     continue
-                out.append({"line": f"{plane.name}/{line.name}", "name": e.name, "hlo_op": str(op),
-                            "hlo_module": mod, "start_ns": float(e.start_ns),
-                            "dur_ns": float(e.duration_ns)})
+                out.append({"line": f"{plane.name}/{line.name}", "name": e.name,
+                            "hlo_op": str(op if op is not None else e.name), "hlo_module": mod,
+                            "start_ns": float(e.start_ns), "dur_ns": float(e.duration_ns)})
     return out, source
 
 
