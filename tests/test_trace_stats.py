@@ -139,3 +139,17 @@ def test_kernel_events_read_a_gpu_plane():
     assert [e["hlo_op"] for e in T.kernel_events(pd, module="jit_run")[0]] == [
         "gemm_fusion_dot.1", "loop_tanh_fusion"]
     assert T.host_launches(pd) == {"cuLaunchKernel": {"calls": 1, "total_us": 0.004, "us_per_call": 0.004}}
+
+
+def test_profile_report_tables():
+    from experiments.bench.profile_report import report
+
+    ev = [_ev("A", "gemm_fusion_dot.1", 0, 1000), _ev("A", "loop_tanh_fusion", 3000, 2000)]
+    prof = T.summarise(ev, 1, HLO)
+    prof.update(source="device", module="jit_run", wall_us_per_update=6.0, host_launches={})
+    row = {"batch_size": 256, "dtype": "bfloat16", "options": {}, "ms_per_update": 0.006,
+           "updates_per_s": 1e3 / 0.006, "kernels_per_update": 2, "profile": prof}
+    text = report({"device": "X", "jax": "0", "date": "d", "update_only": [row, {**row, "profile": {"error": "no CUPTI"}}]})
+    assert "| `gemm` | 1.0 | 1.0 | 1.00 |" in text and "| `loop` | 1.0 | 2.0 | 2.00 |" in text
+    assert "idle between kernels 2 µs (40.0 % of the span 5 µs)" in text
+    assert "no profile: no CUPTI" in text
