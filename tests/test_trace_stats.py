@@ -91,6 +91,15 @@ def test_summarise_per_update_numbers():
     streams = {r["key"]: r["kernels_per_update"] for r in s["by_stream"]}
     assert streams == {"A": 2.0, "B": 0.5}
     assert s["by_kind"][0]["key"] == "?"  # sorted by time, largest first
+    assert s["top_ops"][1] == {"key": "loop_tanh_fusion", "kernels_per_update": 0.5, "us_per_update": 1.0,
+                               "us_per_kernel": 2.0, "scope": "jvp(ChunkActor)/gru", "kind": "loop"}
+    # inside a CUDA graph the annotation names the command buffer; the kernel name finds the op
+    graph = [{**_ev("A", "command_buffer_3", 0, 1000), "name": "gemm_fusion_dot_1"},
+             {**_ev("A", "command_buffer_3", 1000, 500), "name": "sm90_xmma_gemm"}]
+    g = T.summarise(graph, 1, HLO)
+    assert {r["key"]: r["kind"] for r in g["top_ops"]} == {"gemm_fusion_dot.1": "gemm", "command_buffer_3": "?"}
+    assert [r["key"] for r in g["top_kernels"]] == ["gemm_fusion_dot_1", "sm90_xmma_gemm"]
+    assert g["unmatched_kernels_per_update"] == 1.0
     assert T.summarise([], 3) == {"kernels": 0}
 
 

@@ -169,20 +169,36 @@ def summarise(events: list[dict], n_updates: int, hlo_text: str | None = None, d
     busy = union_ns(iv)
     gaps = gaps_ns(iv)
     index = hlo_index(hlo_text, depth) if hlo_text else {}
-    by_line, by_scope, by_kind, by_op = (defaultdict(lambda: [0, 0.0]) for _ in range(4))
-    for e in events:
-        scope, kind = index.get(e["hlo_op"], ("?", "?"))
-        for table, key in ((by_line, e["line"]), (by_scope, scope), (by_kind, kind), (by_op, e["hlo_op"])):
+    # XLA names a fusion's kernel after the instruction with "." → "_" (loop_add_fusion.3 →
+    # loop_add_fusion_3): inside a CUDA graph the annotation names only the command buffer, so
+    # the kernel's own name is what finds its instruction.
+    by_kernel_name = {k.replace(".", "_"): k for k in index}
+
+    def resolve(e) -> str:
+        if e["hlo_op"] in index:
+            return e["hlo_op"]
+        return by_kernel_name.get(e["name"], e["hlo_op"])
+
+    by_line, by_scope, by_kind, by_op, by_name = (defaultdict(lambda: [0, 0.0]) for _ in range(5))
+    resolved = [resolve(e) for e in events]
+    for e, op in zip(events, resolved):
+        scope, kind = index.get(op, ("?", "?"))
+        for table, key in ((by_line, e["line"]), (by_scope, scope), (by_kind, kind), (by_op, op),
+                           (by_name, e["name"])):
             table[key][0] += 1
             table[key][1] += e["dur_ns"]
 
-    def rows(table, limit=None):
+    def rows(table, limit=None, annotate=False):
         items = sorted(table.items(), key=lambda kv: -kv[1][1])[:limit]
-        return [{"key": k, "kernels_per_update": c / n, "us_per_update": t / n / 1e3,
-                 "us_per_kernel": t / c / 1e3} for k, (c, t) in items]
+        out = [{"key": k, "kernels_per_update": c / n, "us_per_update": t / n / 1e3,
+                "us_per_kernel": t / c / 1e3} for k, (c, t) in items]
+        if annotate:  # the instruction's scope and kind, where the HLO names it
+            for r in out:
+                r["scope"], r["kind"] = index.get(r["key"], ("?", "?"))
+        return out
 
     durs = [e["dur_ns"] / 1e3 for e in events]
-    unmatched = sum(e["hlo_op"] not in index for e in events) if index else None
+    unmatched = sum(op not in index for op in resolved) if index else None
     return {
         "updates": n_updates, "kernels_per_update": len(events) / n,
         "span_us": span / n / 1e3, "busy_us": busy / n / 1e3,
@@ -193,7 +209,8 @@ def summarise(events: list[dict], n_updates: int, hlo_text: str | None = None, d
         # kernels whose hlo_op names no instruction of hlo_text (scope and kind then "?")
         "unmatched_kernels_per_update": None if unmatched is None else unmatched / n,
         "by_stream": rows(by_line), "by_scope": rows(by_scope), "by_kind": rows(by_kind),
-        "top_ops": rows(by_op, top),
+        "top_ops": rows(by_op, top, annotate=True),
+        "top_kernels": rows(by_name, top),  # by the kernel's own (library or fusion) name
     }
 
 
