@@ -92,7 +92,8 @@ def test_summarise_per_update_numbers():
     assert streams == {"A": 2.0, "B": 0.5}
     assert s["by_kind"][0]["key"] == "?"  # sorted by time, largest first
     assert s["top_ops"][1] == {"key": "loop_tanh_fusion", "kernels_per_update": 0.5, "us_per_update": 1.0,
-                               "us_per_kernel": 2.0, "scope": "jvp(ChunkActor)/gru", "kind": "loop"}
+                               "us_per_kernel": 2.0, "scope": "jvp(ChunkActor)/gru", "kind": "loop",
+                               "op_name": "jit(run)/while/body/jvp(ChunkActor)/gru/tanh"}
     # inside a CUDA graph the annotation names the command buffer; the kernel name finds the op
     graph = [{**_ev("A", "command_buffer_3", 0, 1000), "name": "gemm_fusion_dot_1"},
              {**_ev("A", "command_buffer_3", 1000, 500), "name": "sm90_xmma_gemm"}]
@@ -162,3 +163,4 @@ def test_profile_report_tables():
     assert "| `gemm` | 1.0 | 1.0 | 1.00 |" in text and "| `loop` | 1.0 | 2.0 | 2.00 |" in text
     assert "idle between kernels 2 µs (40.0 % of the span 5 µs)" in text
     assert "no profile: no CUPTI" in text
+    assert "| `loop_tanh_fusion` | 1.0 | 2.0 | loop | `jit(run)/while/body/jvp(ChunkActor)/gru/tanh` |" in text

@@ -46,6 +46,12 @@ def report(results: dict, top: int = 12) -> str:
         lines += _table(p["by_kind"], top, "kind") + [""]
         lines += _table(p["by_scope"], top, "scope") + [""]
         lines += _table(p["by_stream"], top, "stream") + [""]
+        lines += ["| op | kernels/update | µs/update | kind | op_name (tail) |", "|---|---:|---:|---|---|"]
+        for r in p.get("top_ops", [])[:top]:
+            tail = r.get("op_name", "")[-90:]
+            lines.append(f"| `{r['key']}` | {r['kernels_per_update']:.1f} | {r['us_per_update']:.1f} | "
+                         f"{r.get('kind', '?')} | `{tail}` |")
+        lines.append("")
     return "\n".join(lines)
 
 

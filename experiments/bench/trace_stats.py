@@ -148,6 +148,19 @@ def hlo_index(text: str, depth: int = 2) -> dict[str, tuple[str, str]]:
     return out
 
 
+def hlo_op_names(text: str, limit: int = 200) -> dict[str, str]:
+    """Optimised HLO text → {instruction name: its full ``op_name`` metadata (cut at ``limit``)},
+    e.g. ``jit(run)/while/body/transpose(jvp(vmap(TwinCritic)))/.../gru/input/reduce_sum``."""
+    out = {}
+    for line in text.splitlines():
+        m = _INSTR.match(line)
+        if m:
+            on = _OP_NAME.search(m.group(2))
+            if on:
+                out[m.group(1)] = on.group(1)[-limit:]
+    return out
+
+
 def _quantiles(xs: list[float], qs=(0.1, 0.5, 0.9, 0.99)) -> dict:
     if not xs:
         return {}
@@ -173,6 +186,7 @@ def summarise(events: list[dict], n_updates: int, hlo_text: str | None = None, d
     # loop_add_fusion_3): inside a CUDA graph the annotation names only the command buffer, so
     # the kernel's own name is what finds its instruction.
     by_kernel_name = {k.replace(".", "_"): k for k in index}
+    op_names = hlo_op_names(hlo_text) if hlo_text else {}
 
     def resolve(e) -> str:
         if e["hlo_op"] in index:
@@ -192,9 +206,10 @@ def summarise(events: list[dict], n_updates: int, hlo_text: str | None = None, d
         items = sorted(table.items(), key=lambda kv: -kv[1][1])[:limit]
         out = [{"key": k, "kernels_per_update": c / n, "us_per_update": t / n / 1e3,
                 "us_per_kernel": t / c / 1e3} for k, (c, t) in items]
-        if annotate:  # the instruction's scope and kind, where the HLO names it
+        if annotate:  # the instruction's scope, kind and op_name, where the HLO names it
             for r in out:
                 r["scope"], r["kind"] = index.get(r["key"], ("?", "?"))
+                r["op_name"] = op_names.get(r["key"], "")
         return out
 
     durs = [e["dur_ns"] / 1e3 for e in events]
