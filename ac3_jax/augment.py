@@ -16,9 +16,13 @@ import jax
 import jax.numpy as jnp
 
 
-@partial(jax.jit, static_argnames=("pad", "num_batch_dims"))
+SHIFT_IMPLS = ("pad", "gather")
+
+
+@partial(jax.jit, static_argnames=("pad", "num_batch_dims", "impl"))
 def random_shift(
-    key: jax.Array, images: jax.Array, pad: int = 4, num_batch_dims: int | None = None
+    key: jax.Array, images: jax.Array, pad: int = 4, num_batch_dims: int | None = None,
+    impl: str = "pad",
 ) -> jax.Array:
     """Shift each image by a random integer offset in [-pad, pad]^2 with replicate padding.
 
@@ -31,12 +35,20 @@ def random_shift(
         share their sample's offset (``1`` on ``[N, cams, H, W, C]``: one offset per sample for
         all its cameras). None (default): every leading index gets its own offset (each camera
         view of each sample moves independently).
+      impl: ``"pad"`` (pad with edge copies, then a vmapped dynamic slice: the definition) or
+        ``"gather"`` (the same pixels read directly through clamped row and column indices,
+        two gathers and no padded copy). Equal outputs (tests/test_augment.py); which is faster
+        on the GPU is what ``train.augment_impl`` lets a benchmark find out: with
+        ``encoder_sharing = critic`` one pad fusion took 2.8 ms of a 14.3-ms pixel update on an
+        H200 (experiments/results/profile_2026-12-24).
 
     Returns:
       Same shape and dtype as ``images``.
     """
     if pad < 0:
         raise ValueError(f"pad must be >= 0, got {pad}")
+    if impl not in SHIFT_IMPLS:
+        raise ValueError(f"augment_impl must be one of {SHIFT_IMPLS}, got {impl!r}")
     if images.ndim < 3:
         raise ValueError(f"images must be [..., H, W, C], got shape {images.shape}")
     if pad == 0:
@@ -49,6 +61,13 @@ def random_shift(
     n, s = math.prod(lead[:k]), math.prod(lead[k:])
     x = images.reshape(n, s, h, w, c)
     offsets = jax.random.randint(key, (n, 2), 0, 2 * pad + 1)  # top-left corner in padded image
+
+    if impl == "gather":  # padded[i] = img[clip(i - pad)], so the window is a clamped index
+        rows = jnp.clip(jnp.arange(h)[None] + offsets[:, :1] - pad, 0, h - 1)  # [n, h]
+        cols = jnp.clip(jnp.arange(w)[None] + offsets[:, 1:] - pad, 0, w - 1)  # [n, w]
+        x = jnp.take_along_axis(x, rows[:, None, :, None, None], axis=2)
+        x = jnp.take_along_axis(x, cols[:, None, None, :, None], axis=3)
+        return x.reshape(images.shape)
 
     def crop(img, off):  # img [s, h, w, c]
         padded = jnp.pad(img, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")

@@ -266,6 +266,9 @@ class TrainConfig:
     """Frames stacked per camera in pixel mode (BiGym: 4); ignored for state observations."""
     augment_pad: int = 4
     """RandomShift padding for pixel observations (0 disables)."""
+    augment_impl: str = "pad"
+    """How RandomShift is computed: "pad" (edge-pad then crop) or "gather" (clamped indices,
+    no padded copy); equal outputs, a speed option (ac3_jax/augment.py)."""
     image_size: int = 84
     """Camera resolution in pixel mode (passed to envs.make)."""
     eval_every: int = 10_000
@@ -395,6 +398,7 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(cfg.video_size >= 8, f"video_size={cfg.video_size} must be >= 8")
     need(cfg.frame_stack >= 1, f"frame_stack={cfg.frame_stack} must be >= 1")
     need(cfg.augment_pad >= 0, f"augment_pad={cfg.augment_pad} must be >= 0")
+    need(cfg.augment_impl in ("pad", "gather"), f"augment_impl={cfg.augment_impl!r}; allowed: 'pad', 'gather'")
     need(cfg.image_size >= 8, f"image_size={cfg.image_size} must be >= 8")
     need(cfg.action_norm in ("demo_minmax", "env"), f"action_norm={cfg.action_norm!r}; allowed: 'demo_minmax', 'env'")
     need(cfg.action_norm_margin >= 0, f"action_norm_margin={cfg.action_norm_margin} must be >= 0")

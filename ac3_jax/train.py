@@ -408,8 +408,10 @@ class Trainer:
             obs = {**obs, "pixels": framestack.to_channels(obs["pixels"])}
             next_obs = {**next_obs, "pixels": framestack.to_channels(next_obs["pixels"])}
             if cfg.augment_pad > 0:  # DrQ RandomShift on s_t and s_{t+n}
-                obs["pixels"] = augment.random_shift(k_o, obs["pixels"], cfg.augment_pad)
-                next_obs["pixels"] = augment.random_shift(k_n, next_obs["pixels"], cfg.augment_pad)
+                obs["pixels"] = augment.random_shift(k_o, obs["pixels"], cfg.augment_pad,
+                                                     impl=cfg.augment_impl)
+                next_obs["pixels"] = augment.random_shift(k_n, next_obs["pixels"], cfg.augment_pad,
+                                                          impl=cfg.augment_impl)
         return batch.replace(obs=obs, next_obs=next_obs)
 
     def _batches(self, online, const, k_s, k_a, tables=None, hyper: Hyper | None = None):

@@ -102,3 +102,20 @@ def test_jit_and_key_dependence():
     a, b = f(jax.random.key(7), x), f(jax.random.key(8), x)
     np.testing.assert_array_equal(a, f(jax.random.key(7), x))  # deterministic given the key
     assert not np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("num_batch_dims", [None, 1, 0])
+@pytest.mark.parametrize("dtype", [jnp.uint8, jnp.float32])
+@pytest.mark.parametrize("pad", [1, 4])
+def test_gather_impl_equals_pad_impl(num_batch_dims, dtype, pad):
+    """``impl="gather"`` (clamped indices) returns the same pixels as edge-pad-and-crop, each
+    output an edge-padded crop of its input (the NumPy reference above)."""
+    x = (jax.random.uniform(jax.random.PRNGKey(1), (5, 2, 9, 7, 6)) * 255).astype(dtype)
+    a = random_shift(jax.random.PRNGKey(3), x, pad, num_batch_dims)
+    b = random_shift(jax.random.PRNGKey(3), x, pad, num_batch_dims, impl="gather")
+    assert b.dtype == x.dtype and b.shape == x.shape
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for i in range(x.shape[0]):
+        assert _offset_of(np.asarray(b[i, 1]), np.asarray(x[i, 1]), pad) is not None
+    with pytest.raises(ValueError, match="augment_impl"):
+        random_shift(jax.random.PRNGKey(3), x, pad, impl="roll")

@@ -122,3 +122,13 @@ def test_side_streams_variant_parses():
     assert parse_variant("bfloat16:fused:agent.side_streams=true")[2]["agent"] == {"side_streams": True}
     with pytest.raises(SystemExit, match=r"agent.side_streams='on'.*allowed: true, false"):
         parse_variant("bfloat16:fused:agent.side_streams=on")
+
+
+def test_train_group_variants_keep_their_types():
+    sys.path.insert(0, str(ROOT))
+    from experiments.bench.train_throughput import parse_variant
+
+    extra = parse_variant("bfloat16:fused:train.augment_impl=gather,train.presample_block=25")[2]
+    assert extra["train"] == {"augment_impl": "gather", "presample_block": 25}
+    with pytest.raises(SystemExit, match=r"train.augment_impl='roll'.*allowed: pad, gather"):
+        parse_variant("bfloat16:fused:train.augment_impl=roll")

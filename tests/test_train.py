@@ -177,6 +177,7 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(buffer_size=64, agent=AgentConfig(batch_size=128, chunk_len=4, nstep=2)), "batch_size"),
         (dict(reward=RewardConfig(shaping="quadratic")), "reward.shaping"),
         (dict(execution="closed"), "execution"),
+        (dict(augment_impl="roll"), "augment_impl"),
         (dict(network=NetworkConfig(goal_latent="cosine")), "network.goal_latent"),
         (dict(actor_demo_fraction=0.5), "actor_demo_fraction"),  # needs actor_batch='success'
         (dict(actor_demo_fraction=1.5, agent=AgentConfig(actor_batch="success")), "actor_demo_fraction"),

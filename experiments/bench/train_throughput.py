@@ -104,6 +104,7 @@ VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_j
                    "agent.side_streams": ("true", "false"), "agent.split_critic_pass": ("true", "false"),
                    # TrainConfig.presample_block; must divide --updates (the timed scan's length)
                    "train.presample_block": ("0", "8", "25", "50", "100", "200"),
+                   "train.augment_impl": ("pad", "gather"),  # RandomShift's implementation
                    "network.gru_impl": ("autodiff", "custom", "pallas"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic", "joint"),
                    # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)
@@ -132,7 +133,7 @@ def parse_variant(v: str) -> tuple[str, bool, dict]:
             extra[group][PALLAS_TILE[key]] = int(val)
             continue
         if group == "train":
-            extra[group][field] = int(val)
+            extra[group][field] = val if field == "augment_impl" else int(val)
             continue
         extra[group][field] = (val == "true") if VARIANT_OPTIONS[key] == ("true", "false") else val
     if extra["pallas"] and extra["network"].get("gru_impl") != "pallas":
