@@ -7,7 +7,7 @@
 # of where the 3.3 ms go was a launch count from the HLO and a subtraction (NOTES, "Trainer").
 # Rows: the default at batch 256 and 1024, and side streams + split critic pass at 256 (do the
 # side-stream kernels overlap the main stream's at all?). One process for the 256 rows, one for
-# 1024; the traces stay in /tmp (only the JSON comes back).
+# 1024, then the LayerNorm-backward bench; the traces stay in /tmp (only the JSON comes back).
 # Usage (on the device, after the PREFIX line, inside .snap/): experiments/device/profile_update.sh
 set -u
 : "${OUT:?OUT must name the folder whose files come back}"
@@ -22,4 +22,9 @@ timeout "${AC3_T2:-120}" python3 experiments/bench/train_throughput.py --no-iter
   --repeats 2 --batch-sizes 1024 --variants bfloat16:fused \
   --profile /tmp/prof1024 --out "$OUT/profile_1024.json" > "$OUT/profile_1024.log" 2>&1
 echo "profile 1024 rc=$? at $SECONDS s"
+# The critic's LayerNorm backward alone, four formulations (experiments/bench/ln_backward.py):
+# its two reduction fusions were the update's slowest kernels (226 + 202 us, H200, 2026-12-24).
+timeout "${AC3_T3:-90}" python3 experiments/bench/ln_backward.py --profile /tmp/prof_ln \
+  --out "$OUT/ln_backward.json" > "$OUT/ln_backward.log" 2>&1
+echo "ln_backward rc=$? at $SECONDS s"
 ls -la "$OUT"
