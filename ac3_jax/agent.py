@@ -127,13 +127,14 @@ class Agent:
         # One encoder for all networks (AC3 only; see NetworkConfig.encoder_sharing). Its
         # parameters are the actor's "encoder" subtree, so acting is the plain actor.
         self.shared_encoder = use_critic and net_cfg.encoder_sharing in ("critic", "joint")
-        self.actor_net = networks.ChunkActor(enc(), action_size, C, H, net_cfg.gru, dt, net_cfg.gru_impl)
+        self.actor_net = networks.ChunkActor(enc(), action_size, C, H, net_cfg.gru, dt, net_cfg.gru_impl,
+                                             net_cfg.ln_impl)
         self.encoder_net = enc()
         self.actor_trunk_net = networks.ChunkActor(networks.PassFeatures(), action_size, C, H,
-                                                   net_cfg.gru, dt, net_cfg.gru_impl)
+                                                   net_cfg.gru, dt, net_cfg.gru_impl, net_cfg.ln_impl)
         critic_enc = networks.PassFeatures if self.shared_encoder else enc
         self.critic_net = networks.TwinCritic(
-            lambda: networks.ChunkCritic(critic_enc(), C, H, net_cfg.gru, dt, net_cfg.gru_impl)
+            lambda: networks.ChunkCritic(critic_enc(), C, H, net_cfg.gru, dt, net_cfg.gru_impl, net_cfg.ln_impl)
         )
         self.goal_net = networks.GoalNet(enc(), net_cfg.goal_dim, net_cfg.goal_latent == "unit")
 

@@ -36,6 +36,12 @@ class NetworkConfig:
     dtype: Literal["float32", "bfloat16"] = "float32"
     """Compute dtype of the networks' matmuls/convolutions. Parameters, optimiser state, the
     GRU's carried state and gates, LayerNorm statistics, losses and targets stay float32."""
+    ln_impl: Literal["flax", "custom", "gemm"] = "flax"
+    """The actor's and critics' trunk LayerNorms (not the encoders'): "flax" (``nn.LayerNorm``)
+    or ``networks.FastLayerNorm`` with a hand-written backward, its parameter gradients reduced
+    plainly ("custom") or as a matmul with ones ("gemm"). Same parameters; float32
+    normalisation. A speed option: the critic's two LayerNorm backwards were the update's two
+    slowest kernels on an H200 (experiments/results/profile_2026-12-24)."""
     gru_impl: Literal["autodiff", "custom", "pallas"] = "custom"
     """How the GRU recurrence is differentiated: "custom" (default; ``networks.gru_recurrence``:
     a hand-written backward with the recurrent weight's gradient as one matmul after the loop)
@@ -350,6 +356,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          "agent.split_critic_pass=True with agent.target_in_joint_pass=True; allowed: one of them (one splits the joint pass, the other adds a copy to it)")
     need(not (a.target_in_joint_pass and not a.fused_update),
          "agent.target_in_joint_pass=True needs agent.fused_update=True (the sequential update has no joint critic pass)")
+    need(cfg.network.ln_impl in ("flax", "custom", "gemm"),
+         f"network.ln_impl={cfg.network.ln_impl!r}; allowed: 'flax', 'custom', 'gemm'")
     need(cfg.network.gru_impl in ("autodiff", "custom", "pallas"),
          f"network.gru_impl={cfg.network.gru_impl!r}; allowed: 'autodiff', 'custom', 'pallas'")
     need(cfg.network.gru_impl != "pallas" or cfg.network.gru % 16 == 0,

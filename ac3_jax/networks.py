@@ -26,10 +26,92 @@ Obs = dict[str, jax.Array]
 Dtype = Any  # jnp.float32 or jnp.bfloat16: the compute dtype; parameters always stay float32.
 
 
-def mlp_block(x: jax.Array, width: int, name: str, dtype: Dtype = jnp.float32) -> jax.Array:
+LN_EPS = 1e-6  # flax.linen.LayerNorm's default
+LN_IMPLS = ("flax", "custom", "gemm")
+
+
+def _ln_stats(x32: jax.Array) -> tuple[jax.Array, jax.Array]:
+    mean = x32.mean(-1, keepdims=True)
+    var = jnp.maximum((x32 * x32).mean(-1, keepdims=True) - mean * mean, 0.0)  # flax's fast variance
+    return mean, jax.lax.rsqrt(var + LN_EPS)
+
+
+def _ln_param_grads_reduce(p: jax.Array, dy: jax.Array) -> tuple[jax.Array, jax.Array]:
+    axes = tuple(range(p.ndim - 1))
+    return p.sum(axes), dy.sum(axes)
+
+
+def _ln_param_grads_gemm(p: jax.Array, dy: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Σ over rows of [p, dy] as a matmul with a block of ones (8 rows: a GEMM tile, not a GEMV
+    that XLA could turn back into a reduction)."""
+    f = p.shape[-1]
+    rows = jnp.concatenate([p.reshape(-1, f), dy.reshape(-1, f)], -1)  # [R, 2F]
+    out = jnp.dot(jnp.ones((8, rows.shape[0]), jnp.float32), rows, preferred_element_type=jnp.float32)[0]
+    return out[:f], out[f:]
+
+
+def _make_layer_norm(param_grads: Callable) -> Callable:
+    """A LayerNorm over the last axis with a hand-written backward, everything in float32:
+    y = (x − mean)·rsqrt(var + eps)·scale + bias, dx by the textbook formula, the parameter
+    gradients by ``param_grads(dy ⊙ x̂, dy)``."""
+
+    @jax.custom_vjp
+    def ln(x, scale, bias):
+        mean, rstd = _ln_stats(x.astype(jnp.float32))
+        return (x.astype(jnp.float32) - mean) * rstd * scale + bias
+
+    def fwd(x, scale, bias):
+        mean, rstd = _ln_stats(x.astype(jnp.float32))
+        xhat = (x.astype(jnp.float32) - mean) * rstd
+        return xhat * scale + bias, (xhat, rstd, scale, jnp.zeros((), x.dtype))
+
+    def bwd(res, dy):
+        xhat, rstd, scale, like = res  # like: a scalar of x's dtype
+        g = dy * scale
+        dx = rstd * (g - g.mean(-1, keepdims=True) - xhat * (g * xhat).mean(-1, keepdims=True))
+        d_scale, d_bias = param_grads(dy * xhat, dy)
+        return dx.astype(like.dtype), d_scale, d_bias
+
+    ln.defvjp(fwd, bwd)
+    return ln
+
+
+layer_norm_custom = _make_layer_norm(_ln_param_grads_reduce)
+layer_norm_gemm = _make_layer_norm(_ln_param_grads_gemm)
+
+
+class FastLayerNorm(nn.Module):
+    """``nn.LayerNorm``'s parameters (``scale``, ``bias``; same names and shapes, so checkpoints
+    and parameter trees are interchangeable) with a hand-written backward (``network.ln_impl``):
+    "custom" reduces the parameter gradients plainly, "gemm" as a matmul with ones. Why: on an
+    H200 the backward of the critic's two LayerNorms, run under the twins' and the joint pass's
+    vmaps, were the update's two slowest kernels (226 + 202 µs of 3.1 ms,
+    experiments/results/profile_2026-12-24). Statistics and normalisation in float32 (flax's
+    bf16 LayerNorm normalises in bf16), output in ``dtype``."""
+
+    dtype: Dtype = jnp.float32
+    impl: str = "custom"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        f = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (f,))
+        bias = self.param("bias", nn.initializers.zeros, (f,))
+        fn = layer_norm_gemm if self.impl == "gemm" else layer_norm_custom
+        return fn(x, scale, bias).astype(self.dtype)
+
+
+def layer_norm(dtype: Dtype, name: str, impl: str = "flax") -> nn.Module:
+    if impl not in LN_IMPLS:
+        raise ValueError(f"network.ln_impl must be one of {LN_IMPLS}, got {impl!r}")
+    return nn.LayerNorm(dtype=dtype, name=name) if impl == "flax" else FastLayerNorm(dtype, impl, name=name)
+
+
+def mlp_block(x: jax.Array, width: int, name: str, dtype: Dtype = jnp.float32,
+              ln_impl: str = "flax") -> jax.Array:
     """Dense → LayerNorm → SiLU (LayerNorm statistics are always reduced in float32)."""
     x = nn.Dense(width, dtype=dtype, name=f"{name}_dense")(x)
-    x = nn.LayerNorm(dtype=dtype, name=f"{name}_ln")(x)
+    x = layer_norm(dtype, f"{name}_ln", ln_impl)(x)
     return nn.silu(x)
 
 
@@ -314,6 +396,7 @@ class ChunkActor(nn.Module):
     gru: int = 512
     dtype: Dtype = jnp.float32
     gru_impl: str = "custom"
+    ln_impl: str = "flax"
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
@@ -323,8 +406,8 @@ class ChunkActor(nn.Module):
             "step_embed", nn.initializers.normal(0.02), (self.chunk_len, self.hidden)
         )  # == Dense(one_hot(step)) without bias
         x = nn.Dense(self.hidden, dtype=dt, name="in")(feat)[:, None, :] + step_emb[None].astype(dt)
-        x = nn.silu(nn.LayerNorm(dtype=dt, name="in_ln")(x))
-        x = mlp_block(x, self.hidden, "mlp1", dt)
+        x = nn.silu(layer_norm(dt, "in_ln", self.ln_impl)(x))
+        x = mlp_block(x, self.hidden, "mlp1", dt, self.ln_impl)
         h = ChunkGRU(self.gru, dt, self.gru_impl, name="gru")(x)
         out = nn.Dense(self.action_size, dtype=dt, name="head")(h).astype(jnp.float32)
         return jnp.tanh(out)  # f32 [B, C, A]
@@ -339,6 +422,7 @@ class ChunkCritic(nn.Module):
     gru: int = 512
     dtype: Dtype = jnp.float32
     gru_impl: str = "custom"
+    ln_impl: str = "flax"
 
     @nn.compact
     def __call__(self, obs: Obs, actions: jax.Array) -> jax.Array:  # actions [B, C, A]
@@ -352,8 +436,8 @@ class ChunkCritic(nn.Module):
             + nn.Dense(self.hidden, use_bias=False, dtype=dt, name="in_act")(actions)
             + step_emb[None].astype(dt)
         )
-        x = nn.silu(nn.LayerNorm(dtype=dt, name="in_ln")(x))
-        x = mlp_block(x, self.hidden, "mlp1", dt)
+        x = nn.silu(layer_norm(dt, "in_ln", self.ln_impl)(x))
+        x = mlp_block(x, self.hidden, "mlp1", dt, self.ln_impl)
         h = ChunkGRU(self.gru, dt, self.gru_impl, name="gru")(x)
         # The Q head reads the last hidden state in float32.
         return nn.Dense(1, name="q")(h[:, -1].astype(jnp.float32))[:, 0]  # f32 [B]

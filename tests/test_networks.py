@@ -241,3 +241,32 @@ def test_pallas_gru_needs_a_width_of_16s():
     with pytest.raises(ValueError, match=r"network\.gru=24 with network\.gru_impl='pallas'; allowed: a multiple of 16"):
         validate(TrainConfig(network=NetworkConfig(gru=24, gru_impl="pallas")))
     validate(TrainConfig(network=NetworkConfig(gru=32, gru_impl="pallas")))
+
+
+@pytest.mark.parametrize("impl", ["custom", "gemm"])
+def test_fast_layer_norm_matches_flax_in_the_trunks(impl):
+    """network.ln_impl: the actor and critic with FastLayerNorm have flax's parameter tree, and
+    (float32) the same outputs and parameter gradients to float rounding."""
+    from ac3_jax import networks as N
+
+    B, C, A = 3, 4, 2
+    obs = {"privileged": jax.random.normal(jax.random.PRNGKey(0), (B, 5)),
+           "proprio": jax.random.normal(jax.random.PRNGKey(1), (B, 3))}
+    acts = jax.random.uniform(jax.random.PRNGKey(2), (B, C, A), minval=-1, maxval=1)
+    enc = lambda: N.StateEncoder(16, 16)
+    for make, args in ((lambda li: N.ChunkActor(enc(), A, C, 16, 16, ln_impl=li), (obs,)),
+                       (lambda li: N.ChunkCritic(enc(), C, 16, 16, ln_impl=li), (obs, acts))):
+        ref_net, net = make("flax"), make(impl)
+        params = ref_net.init(jax.random.PRNGKey(3), *args)["params"]
+        p2 = net.init(jax.random.PRNGKey(3), *args)["params"]
+        assert jax.tree.structure(params) == jax.tree.structure(p2)
+        # nonzero LayerNorm parameters, so their gradients are not trivially the same
+        params = jax.tree.map(lambda x: x + 0.1 * jnp.sin(jnp.arange(x.size).reshape(x.shape)), params)
+        f = lambda n: (lambda p: jnp.sum(jnp.sin(n.apply({"params": p}, *args))))
+        np.testing.assert_allclose(ref_net.apply({"params": params}, *args),
+                                   net.apply({"params": params}, *args), rtol=1e-5, atol=1e-5)
+        g_ref, g = jax.grad(f(ref_net))(params), jax.grad(f(net))(params)
+        for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="network.ln_impl"):
+        N.layer_norm(jnp.float32, "x", "apex")

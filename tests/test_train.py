@@ -178,6 +178,7 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(reward=RewardConfig(shaping="quadratic")), "reward.shaping"),
         (dict(execution="closed"), "execution"),
         (dict(augment_impl="roll"), "augment_impl"),
+        (dict(network=NetworkConfig(ln_impl="apex")), "network.ln_impl"),
         (dict(network=NetworkConfig(goal_latent="cosine")), "network.goal_latent"),
         (dict(actor_demo_fraction=0.5), "actor_demo_fraction"),  # needs actor_batch='success'
         (dict(actor_demo_fraction=1.5, agent=AgentConfig(actor_batch="success")), "actor_demo_fraction"),

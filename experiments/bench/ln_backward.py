@@ -12,9 +12,10 @@ axes (2, 3) and keep the outer (0, 1) and the feature axis, where the actor's re
 Variants of y = LayerNorm(x)·scale + bias on x [2, 2, B, C, F] (bf16 in, float32 statistics),
 each differentiated w.r.t. (x, scale, bias) with scale and bias per instance [2, 2, F]:
   flax        ``nn.LayerNorm`` under ``jax.vmap`` twice: what the critic does now
-  custom      a ``custom_vjp`` LayerNorm with the textbook backward (plain reductions)
-  custom_gemm the same, the parameter gradients as a matmul of the rows with a ones block
-              (tensor cores instead of a column reduction)
+  custom      ``networks.layer_norm_custom`` (``network.ln_impl = custom``): a ``custom_vjp``
+              LayerNorm with the textbook backward (plain reductions)
+  custom_gemm ``networks.layer_norm_gemm`` (``ln_impl = gemm``): the parameter gradients as a
+              matmul of the rows with a ones block (tensor cores instead of a column reduction)
   rows_major  ``flax`` on x reshaped to [4, B·C, F] (one vmap over a merged instance axis)
 Each is a jitted scan of ``--reps`` dependent calls; the time is per call. With ``--profile``
 each also gets trace_stats' read-out (kernels, time by op).
@@ -39,52 +40,7 @@ import jax.numpy as jnp
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-EPS = 1e-6  # flax.linen.LayerNorm's default
-
-
-def _stats(x32):
-    mean = x32.mean(-1, keepdims=True)
-    var = jnp.maximum((x32 * x32).mean(-1, keepdims=True) - mean * mean, 0.0)  # flax's fast variance
-    return mean, jax.lax.rsqrt(var + EPS)
-
-
-def _make_custom(param_grads):
-    @jax.custom_vjp
-    def ln(x, scale, bias):
-        mean, rstd = _stats(x.astype(jnp.float32))
-        return (x.astype(jnp.float32) - mean) * rstd * scale + bias
-
-    def fwd(x, scale, bias):
-        mean, rstd = _stats(x.astype(jnp.float32))
-        xhat = (x.astype(jnp.float32) - mean) * rstd
-        return xhat * scale + bias, (xhat, rstd, scale, jnp.zeros((), x.dtype))
-
-    def bwd(res, dy):
-        xhat, rstd, scale, like = res  # like: a scalar of x's dtype
-        g = dy * scale
-        dx = rstd * (g - g.mean(-1, keepdims=True) - xhat * (g * xhat).mean(-1, keepdims=True))
-        d_scale, d_bias = param_grads(dy * xhat, dy)
-        return dx.astype(like.dtype), d_scale, d_bias
-
-    ln.defvjp(fwd, bwd)
-    return ln
-
-
-def _reduce_grads(p, dy):
-    axes = tuple(range(p.ndim - 1))
-    return p.sum(axes), dy.sum(axes)
-
-
-def _gemm_grads(p, dy):
-    f = p.shape[-1]
-    rows = jnp.concatenate([p.reshape(-1, f), dy.reshape(-1, f)], -1)  # [R, 2F]
-    ones = jnp.ones((8, rows.shape[0]), jnp.float32)  # 8 rows: a GEMM tile, not a GEMV
-    out = jnp.dot(ones, rows, preferred_element_type=jnp.float32)[0]
-    return out[:f], out[f:]
-
-
-LN_CUSTOM = _make_custom(_reduce_grads)
-LN_GEMM = _make_custom(_gemm_grads)
+from ac3_jax.networks import LN_EPS as EPS, layer_norm_custom as LN_CUSTOM, layer_norm_gemm as LN_GEMM  # noqa: E402
 
 
 def _flax_ln(x, scale, bias):  # as the critic's: bf16 output, float32 statistics and parameters

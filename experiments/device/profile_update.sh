@@ -5,17 +5,19 @@
 # summed kernel time, the time some stream is busy, the idle time between kernels, time by
 # op_name scope and by kernel kind, the host's launch calls). Until 2026-12-24 every statement
 # of where the 3.3 ms go was a launch count from the HLO and a subtraction (NOTES, "Trainer").
-# Rows: the default at batch 256 and 1024, and side streams + split critic pass at 256 (do the
-# side-stream kernels overlap the main stream's at all?). One process for the 256 rows, one for
+# Rows: the default at batch 256 and 1024, and at 256 the trunk LayerNorms with a hand-written
+# backward (network.ln_impl = custom, gemm): the critic's two LayerNorm backwards were the
+# update's slowest kernels on an H200 (results/profile_2026-12-24; side streams + split critic
+# pass were profiled there too). One process for the 256 rows, one for
 # 1024, then the LayerNorm-backward bench; the traces stay in /tmp (only the JSON comes back).
 # Usage (on the device, after the PREFIX line, inside .snap/): experiments/device/profile_update.sh
 set -u
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1
-t=${AC3_T1:-200}
+t=${AC3_T1:-260}
 timeout "$t" python3 experiments/bench/train_throughput.py --no-iteration --updates 200 --repeats 3 \
-  --batch-sizes 256 --variants bfloat16:fused \
-  bfloat16:fused:agent.side_streams=true,agent.split_critic_pass=true \
+  --batch-sizes 256 --variants bfloat16:fused bfloat16:fused:network.ln_impl=custom \
+  bfloat16:fused:network.ln_impl=gemm \
   --profile /tmp/prof256 --out "$OUT/profile_256.json" > "$OUT/profile_256.log" 2>&1
 echo "profile 256 rc=$? at $SECONDS s"; tail -c 1500 "$OUT/profile_256.log"
 timeout "${AC3_T2:-120}" python3 experiments/bench/train_throughput.py --no-iteration --updates 100 \
