@@ -164,3 +164,13 @@ def test_profile_report_tables():
     assert "idle between kernels 2 µs (40.0 % of the span 5 µs)" in text
     assert "no profile: no CUPTI" in text
     assert "| `loop_tanh_fusion` | 1.0 | 2.0 | loop | `jit(run)/while/body/jvp(ChunkActor)/gru/tanh` |" in text
+
+
+def test_profile_call_keeps_the_output_when_the_trace_cannot_be_read(tmp_path, monkeypatch):
+    f = jax.jit(lambda x: x * 2.0)
+    x = jnp.arange(3.0)
+    jax.block_until_ready(f(x))
+    monkeypatch.setattr(T, "_read", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no CUPTI")))
+    s, out = T.profile_call(f, (x,), 1, str(tmp_path))
+    assert s["error"] == "RuntimeError: no CUPTI" and s["wall_us_per_update"] > 0
+    np.testing.assert_array_equal(out, [0.0, 2.0, 4.0])

@@ -249,8 +249,9 @@ def profile_call(fn, args: tuple, n_updates: int, trace_dir: str, hlo_text: str 
                  depth: int = 2):
     """Run ``fn(*args)`` once under ``jax.profiler.trace(trace_dir)`` (compile and warm it first)
     and summarise the kernels of the program that ran most of them. Returns the summary with
-    ``module``, ``source`` (device or host), the host launch calls and the call's wall time,
-    and ``fn``'s output (its donated inputs are gone)."""
+    ``module``, ``source`` (device or host), the host launch calls and the call's wall time
+    (``{"error": ...}`` and the wall time if the trace cannot be read), and ``fn``'s output
+    (its donated inputs are gone)."""
     import time
 
     import jax
@@ -260,6 +261,15 @@ def profile_call(fn, args: tuple, n_updates: int, trace_dir: str, hlo_text: str 
         out = fn(*args)
         jax.block_until_ready(out)
         wall = time.perf_counter() - t0
+    try:  # the call's output (its donated inputs are gone) comes back even if reading fails
+        s = _read(trace_dir, n_updates, hlo_text, depth)
+    except Exception as e:  # noqa: BLE001
+        s = {"error": f"{type(e).__name__}: {e}"[:500]}
+    s["wall_us_per_update"] = 1e6 * wall / n_updates
+    return s, out
+
+
+def _read(trace_dir: str, n_updates: int, hlo_text: str | None, depth: int) -> dict:
     from jax.profiler import ProfileData
 
     pd = ProfileData.from_file(latest_xspace(trace_dir))
@@ -270,7 +280,7 @@ def profile_call(fn, args: tuple, n_updates: int, trace_dir: str, hlo_text: str 
     module = max(modules, key=modules.get) if modules else None
     events = [e for e in events if e["hlo_module"] == module]
     s = summarise(events, n_updates, hlo_text, depth)
-    s.update(module=module, source=source, wall_us_per_update=1e6 * wall / n_updates,
+    s.update(module=module, source=source,
              other_modules={k: v for k, v in modules.items() if k != module},
              host_launches=host_launches(pd))
-    return s, out
+    return s

@@ -81,7 +81,9 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
     if profile_dir:
         from experiments.bench.trace_stats import profile_call
 
-        try:  # a trace that cannot be taken (no CUPTI, say) must not cost the row its timing
+        # a trace that cannot be read (no CUPTI, say) gives {"error": ...} and keeps the row;
+        # one that cannot even start has not run the scan, so ts is still whole
+        try:
             prof, (ts, l) = profile_call(f, (ts, const), n_updates * seeds, profile_dir, hlo)
         except Exception as e:  # noqa: BLE001
             prof = {"error": f"{type(e).__name__}: {e}"[:500]}
