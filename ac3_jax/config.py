@@ -272,7 +272,7 @@ class TrainConfig:
     """Frames stacked per camera in pixel mode (BiGym: 4); ignored for state observations."""
     augment_pad: int = 4
     """RandomShift padding for pixel observations (0 disables)."""
-    augment_impl: str = "pad"
+    augment_impl: Literal["pad", "gather"] = "pad"
     """How RandomShift is computed: "pad" (edge-pad then crop) or "gather" (clamped indices,
     no padded copy); equal outputs, a speed option (ac3_jax/augment.py)."""
     image_size: int = 84
