@@ -57,8 +57,7 @@ def _make_layer_norm(param_grads: Callable) -> Callable:
 
     @jax.custom_vjp
     def ln(x, scale, bias):
-        mean, rstd = _ln_stats(x.astype(jnp.float32))
-        return (x.astype(jnp.float32) - mean) * rstd * scale + bias
+        return fwd(x, scale, bias)[0]
 
     def fwd(x, scale, bias):
         mean, rstd = _ln_stats(x.astype(jnp.float32))

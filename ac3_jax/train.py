@@ -188,6 +188,9 @@ class Trainer:
             A, "pixels" if cfg.obs == "pixels" else "state", self.state_keys, cfg.agent,
             cfg.network, use_critic=cfg.method == "ac3",
         )
+        # G(s) as a callable hashed by the goal net's value: the goal pre-training's programs
+        # take it as a static argument, so every trainer with an equal net shares them
+        self.goal_apply = goal.ModuleApply(self.agent.goal_net)
         self.rows = cfg.buffer_size // cfg.num_envs
         eval_env = make_batch_env(cfg.eval_episodes)
         eval_args = (self.agent, cfg.execution, cfg.ensemble_weight, cfg.agent.chunk_len,
@@ -246,9 +249,8 @@ class Trainer:
         goal_params = jax.jit(self.agent.goal_net.init)(k_gnet, example)["params"]  # single frames
         if self.uses_goal:  # the bank's zeros; pretrain_goal (now or later) fills it
             demo_obs = self.demo_obs()
-            g_apply = goal.ModuleApply(self.agent.goal_net)
-            like = jax.eval_shape(lambda p: goal.latent_bank(g_apply, p, demo_obs, lengths, obs_norm),
-                                  goal_params)
+            like = jax.eval_shape(lambda p: goal.latent_bank(self.goal_apply, p, demo_obs, lengths,
+                                                             obs_norm), goal_params)
             bank = jnp.zeros(like.shape, like.dtype)
         else:
             bank = jnp.zeros((1, cfg.network.goal_dim), jnp.float32)
@@ -296,12 +298,11 @@ class Trainer:
         k_goal = jax.random.split(key, 5)[1]
         lengths = np.asarray(self.demos.lengths)
         t0 = time.time()
-        g_apply = goal.ModuleApply(self.agent.goal_net)  # hashed by value: one program for all
-        params, hist = goal.pretrain(g_apply, goal_params, self.demo_obs(), lengths,
+        params, hist = goal.pretrain(self.goal_apply, goal_params, self.demo_obs(), lengths,
                                      self.cfg.reward, k_goal, normalize=obs_norm)
         info = {"goal/pretrain_s": time.time() - t0,
                 "goal/loss_first": hist[0], "goal/loss_last": hist[-1]}
-        bank = goal.latent_bank(g_apply, params, self.demo_obs(), lengths, obs_norm)
+        bank = goal.latent_bank(self.goal_apply, params, self.demo_obs(), lengths, obs_norm)
         return params, bank, info
 
     def policy_obs(self, obs, frames):
@@ -312,9 +313,6 @@ class Trainer:
         stacked = (frames.frames if frames is not None
                    else jnp.repeat(obs["pixels"][:, None], self.cfg.frame_stack, axis=1))
         return {**obs, "pixels": framestack.to_channels(stacked)}
-
-    def goal_apply(self, params, obs):
-        return self.agent.goal_net.apply({"params": params}, obs)
 
     # ---- the jitted iteration ----------------------------------------------------------------
     def _collect_step(self, ts: TrainState, const: Constants):
