@@ -238,7 +238,7 @@ class Agent:
         """Gradients of the fused update: (critic grads, actor grads, metrics).
 
         1. π on [s; s'] in one actor forward (both use the current actor; only the s half
-           receives a cotangent).
+           receives a cotangent), or two with ``cfg.next_action_pass = "separate"``.
         2. y from the target twin critics at (s', π(s') + ε).
         3. One forward/backward of the twin critics stacked with a stop-gradient copy of
            themselves: copy 0 scores the executed chunk (TD loss, parameter gradients), copy 1
@@ -252,11 +252,8 @@ class Agent:
         cfg = self.cfg
         lam_q = cfg.lambda_q if lambda_q is None else lambda_q
         ab = batch if actor_batch is None else actor_batch
-        n = ab.actions.shape[0]
-        obs_all = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ab.obs, batch.next_obs)
-        pred_all, actor_vjp = jax.vjp(lambda p: self.actor_apply(p, obs_all), state.actor)
-        pred, next_a = pred_all[:n], pred_all[n:]
         sg = jax.lax.stop_gradient
+        pred, next_a, actor_pull = self._actor_rows(self.actor_apply, state.actor, ab.obs, batch.next_obs)
         merged = cfg.target_in_joint_pass
         if merged:  # the target twins become copy 2 of the joint pass
             next_a = losses.smoothed_target_actions(next_a, key, cfg)
@@ -276,7 +273,7 @@ class Agent:
             (_, m_c), g_c = self._side(td_grads, 1)(state.critic, state.critic_target, next_a, batch, key)
             g_pred, m_a = self._actor_q_grad(
                 lambda cp, a: self.critic_apply(cp, ab.obs, a), state, pred, ab, lam_q, target)
-            (g_a,) = actor_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+            (g_a,) = actor_pull(g_pred)
             return g_c, g_a, {**m_c, **m_a}
 
         def joint(critic_params, pred):
@@ -296,8 +293,26 @@ class Agent:
         (_, metrics), (g_c, g_pred) = jax.value_and_grad(joint, argnums=(0, 1), has_aux=True)(
             state.critic, pred
         )
-        (g_a,) = actor_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+        (g_a,) = actor_pull(g_pred)
         return g_c, g_a, metrics
+
+    def _actor_rows(self, apply, params, x, x_next, diff_input: bool = False):
+        """(π(s), π(s_{t+n}), pull): ``apply(params, x)`` at x (the s rows) and at x_next, and
+        ``pull(g)``, the vector-Jacobian product of π(s) at the cotangent g: a tuple of the
+        gradients for ``params`` (and for ``x`` with ``diff_input``: the shared encoder's
+        features). π(s_{t+n}) gets none. ``cfg.next_action_pass``: "joint" runs one forward on
+        the rows [x; x_next], whose backward then carries zeros for the x_next rows;
+        "separate" runs two, with a backward on the x rows only."""
+        primals = (params, x) if diff_input else (params,)
+        rows = lambda a: a[1] if diff_input else x
+        if self.cfg.next_action_pass == "separate":
+            pred, vjp = jax.vjp(lambda *a: apply(a[0], rows(a)), *primals)
+            return pred, apply(jax.lax.stop_gradient(params), x_next), vjp
+        n = jax.tree.leaves(x)[0].shape[0]
+        cat = lambda a, b: jnp.concatenate([a, b])
+        pred_all, vjp = jax.vjp(lambda *a: apply(a[0], jax.tree.map(cat, rows(a), x_next)), *primals)
+        pred, next_a = pred_all[:n], pred_all[n:]
+        return pred, next_a, lambda g: vjp(cat(g, jnp.zeros_like(next_a)))
 
     def _fused_grads_shared(self, state: AgentState, batch, key: jax.Array, actor_batch=None,
                             lambda_q: jax.Array | None = None):
@@ -335,9 +350,8 @@ class Agent:
             f_ab, f_next = f_both[:n], f_both[n:]
         f_ab, f_next = sg(f_ab), sg(f_next)
         # the features' cotangent g_fa is used by "joint" only; XLA drops it otherwise
-        pred_all, trunk_vjp = jax.vjp(
-            lambda p, fa: self.actor_trunk_apply(p, jnp.concatenate([fa, f_next])), trunk_p, f_ab)
-        pred, next_a = pred_all[:n], pred_all[n:]
+        pred, next_a, trunk_pull = self._actor_rows(self.actor_trunk_apply, trunk_p, f_ab, f_next,
+                                                    diff_input=True)
         merged = cfg.target_in_joint_pass
         if merged:  # the target twins become copy 2 of the joint pass
             next_a = losses.smoothed_target_actions(next_a, key, cfg)
@@ -364,7 +378,7 @@ class Agent:
             g_c, g_pred, g_f, m_c, m_a = self._joint_grads_shared(
                 state, batch, ab, pred, next_a, f_c, f_ab, f_next, merged, lam_q, target,
                 None if merged else y)
-        g_trunk, g_fa = trunk_vjp(jnp.concatenate([g_pred, jnp.zeros_like(next_a)]))
+        g_trunk, g_fa = trunk_pull(g_pred)
         if actor_trains_enc and actor_batch is None:  # the actor read f_c's values
             g_f = g_f + g_fa
         (g_enc,) = enc_vjp(g_f)

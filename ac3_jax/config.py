@@ -174,6 +174,13 @@ class AgentConfig:
     the joint critic forward (stacked with the online twins' two copies) instead of a pass of
     their own before it: one chained GRU forward fewer per update, the same y (gradient stopped)
     and the same gradients. The backward pass then also carries the (zero-cotangent) target copy."""
+    next_action_pass: Literal["joint", "separate"] = "joint"
+    """With ``fused_update``: how the actor computes π(s) (which gets a backward pass) and
+    π(s_{t+n}) (forward only: it feeds y). "joint": one forward on the rows [s; s_{t+n}], whose
+    backward then also runs over the s_{t+n} rows with a zero cotangent, i.e. the actor's whole
+    backward (GRU chain, stacks, LayerNorms) on twice the rows it needs. "separate": π(s) with
+    its backward and π(s_{t+n}) in a forward of its own: one more chained GRU forward, a
+    backward on half the rows. The same values (row-independent networks) and gradients."""
     side_streams: bool = False
     """With ``fused_update``: run the target twins' forward (y) and the critic's optimiser step
     with the soft target update on side GPU streams (XLA stream annotation, ac3_jax/streams.py),
@@ -365,6 +372,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          "agent.split_critic_pass=True with agent.target_in_joint_pass=True; allowed: one of them (one splits the joint pass, the other adds a copy to it)")
     need(not (a.target_in_joint_pass and not a.fused_update),
          "agent.target_in_joint_pass=True needs agent.fused_update=True (the sequential update has no joint critic pass)")
+    need(a.next_action_pass in ("joint", "separate"),
+         f"agent.next_action_pass={a.next_action_pass!r}; allowed: 'joint', 'separate'")
     need(cfg.network.ln_impl in ("flax", "custom", "gemm"),
          f"network.ln_impl={cfg.network.ln_impl!r}; allowed: 'flax', 'custom', 'gemm'")
     need(cfg.network.gru_impl in ("autodiff", "custom", "staged", "pallas"),

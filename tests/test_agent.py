@@ -199,6 +199,39 @@ def test_target_in_joint_pass_gives_the_same_gradients(encoder_sharing, own_acto
     assert dots(merged) < dots(base)
 
 
+@pytest.mark.parametrize("encoder_sharing", ["separate", "critic", "joint"])
+@pytest.mark.parametrize("own_actor_batch", [False, True])
+def test_separate_next_action_pass_gives_the_same_gradients(encoder_sharing, own_actor_batch):
+    """agent.next_action_pass='separate': π(s) with its backward and π(s') in a forward of its
+    own give the joint [s; s'] pass's gradients and metrics, and no actor matmul runs on the
+    2N rows any more (the joint pass's backward carried zeros for the s' half)."""
+    kw, sep, state, batch, ab, key, _ = _fused_grads_match(
+        dict(next_action_pass="separate"), encoder_sharing, own_actor_batch, 13, 5, None)
+
+    def actor_dot_rows(agent):  # lhs rows of the un-batched GRU step matmuls (h·W_h forward,
+        # [d_r, d_z, d_a]·W_hᵀ backward; gru = 16): the actor's (the critics' are vmapped)
+        jx = jax.make_jaxpr(agent.fused_grads)(state, batch, key, ab)
+        rows = []
+
+        def walk(jaxpr):
+            for e in jaxpr.eqns:
+                if e.primitive.name == "dot_general" and len(e.invars[0].aval.shape) == 2 \
+                        and e.invars[1].aval.shape in ((16, 48), (48, 16)):
+                    rows.append(e.invars[0].aval.shape[0])
+                for sub in jax.extend.core.jaxprs_in_params(e.params):
+                    walk(sub)
+        walk(jx.jaxpr)
+        return rows
+    joint_rows, sep_rows = actor_dot_rows(_agent(**kw)), actor_dot_rows(sep)
+    assert 2 * N in joint_rows and 2 * N not in sep_rows and N in sep_rows
+
+
+def test_bad_next_action_pass_is_refused():
+    from ac3_jax.config import TrainConfig, validate
+    with pytest.raises(ValueError, match="agent.next_action_pass='both'; allowed: 'joint', 'separate'"):
+        validate(TrainConfig(agent=AgentConfig(next_action_pass="both")))
+
+
 def test_target_in_joint_pass_needs_the_fused_update():
     from ac3_jax.config import TrainConfig, validate
     with pytest.raises(ValueError, match="agent.target_in_joint_pass.*fused_update"):

@@ -5,10 +5,9 @@
 # summed kernel time, the time some stream is busy, the idle time between kernels, time by
 # op_name scope and by kernel kind, the host's launch calls). Until 2026-12-24 every statement
 # of where the 3.3 ms go was a launch count from the HLO and a subtraction (NOTES, "Trainer").
-# Rows: the default at batch 256 and 1024, and at 256 with flax's LayerNorm
-# (network.ln_impl = flax, the default until 2026-12-24: its backward under the twins' and the
-# joint pass's vmaps was the update's two slowest kernels; "gemm" ran 325.8 updates/s against
-# its 300.2 on the H100, results/ln_gemm_2026-12-24), and the GRU backward with its per-step
+# Rows: the default at batch 256 and 1024, and at 256 with π(s') in a forward of its own
+# (agent.next_action_pass = separate: the joint [s; s'] actor pass's backward runs on twice the
+# rows it needs, the s' half with a zero cotangent), and the GRU backward with its per-step
 # cotangents materialised behind optimisation barriers (network.gru_impl = staged: do the
 # critic's ≈ 125-µs stack fusions recompute them from the residuals?). One process for the 256 rows, one for
 # 1024, then the LayerNorm-backward bench; the traces stay in /tmp (only the JSON comes back).
@@ -18,8 +17,8 @@ set -u
 export PYTHONUNBUFFERED=1
 t=${AC3_T1:-260}
 timeout "$t" python3 experiments/bench/train_throughput.py --no-iteration --updates 200 --repeats 3 \
-  --batch-sizes 256 --variants bfloat16:fused bfloat16:fused:network.gru_impl=staged \
-  bfloat16:fused:network.ln_impl=flax --dump-hlo /tmp/hlo256 \
+  --batch-sizes 256 --variants bfloat16:fused bfloat16:fused:agent.next_action_pass=separate \
+  bfloat16:fused:network.gru_impl=staged --dump-hlo /tmp/hlo256 \
   --profile /tmp/prof256 --out "$OUT/profile_256.json" > "$OUT/profile_256.log" 2>&1
 echo "profile 256 rc=$? at $SECONDS s"; tail -c 1500 "$OUT/profile_256.log"
 # The optimised HLO of the default and of staged (≈ 4 MB of text each, ≈ 0.5 MB compressed): what
