@@ -117,9 +117,9 @@ class Agent:
         C, H = agent_cfg.chunk_len, net_cfg.hidden
         dt = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[net_cfg.dtype]
 
-        def enc():
+        def enc(param_rows: int = 0):
             return networks.make_encoder(obs_kind, H, net_cfg.feature_dim, state_keys, dt,
-                                         net_cfg.view_towers)
+                                         net_cfg.view_towers, param_rows)
 
         if net_cfg.encoder_sharing not in networks.ENCODER_SHARING:
             raise ValueError(f"network.encoder_sharing must be one of {networks.ENCODER_SHARING}, "
@@ -132,10 +132,17 @@ class Agent:
         self.encoder_net = enc()
         self.actor_trunk_net = networks.ChunkActor(networks.PassFeatures(), action_size, C, H,
                                                    net_cfg.gru, dt, net_cfg.gru_impl, net_cfg.ln_impl)
-        critic_enc = networks.PassFeatures if self.shared_encoder else enc
-        self.critic_net = networks.TwinCritic(
-            lambda: networks.ChunkCritic(critic_enc(), C, H, net_cfg.gru, dt, net_cfg.gru_impl, net_cfg.ln_impl)
-        )
+        def twin_critic(param_rows: int = 0):
+            """The twin critics; ``param_rows`` > 0: the "rows" joint pass's form (same
+            parameters; their gradients count the first param_rows rows only)."""
+            def critic():
+                e = networks.PassFeatures() if self.shared_encoder else enc(param_rows)
+                return networks.ChunkCritic(e, C, H, net_cfg.gru, dt, net_cfg.gru_impl, net_cfg.ln_impl,
+                                            param_rows)
+            return networks.TwinCritic(critic)
+
+        self._twin_critic = twin_critic
+        self.critic_net = twin_critic()
         self.goal_net = networks.GoalNet(enc(), net_cfg.goal_dim, net_cfg.goal_latent == "unit")
 
         def opt(lr):
@@ -276,6 +283,12 @@ class Agent:
             (g_a,) = actor_pull(g_pred)
             return g_c, g_a, {**m_c, **m_a}
 
+        if cfg.joint_pass == "rows":
+            g_c, g_pred, m_c, m_a = self._joint_rows(
+                state, batch, ab, pred, batch.obs, ab.obs, y, lam_q, target)[:4]
+            (g_a,) = actor_pull(g_pred)
+            return g_c, g_a, {**m_c, **m_a}
+
         def joint(critic_params, pred):
             stacked = self._joint_critics(critic_params, state, merged)
             acts = jnp.stack([batch.actions, pred, next_a] if merged else [batch.actions, pred])
@@ -387,12 +400,38 @@ class Agent:
             g_enc = jax.tree.map(jnp.add, g_enc, g_enc_a)
         return g_c, {**g_trunk, "encoder": g_enc}, {**m_c, **m_a}
 
+    def _joint_rows(self, state, batch, ab, pred, obs, ab_obs, y, lam_q, target, feats=False):
+        """``cfg.joint_pass = "rows"``: the joint critic pass as ONE twin-critic pass on the rows
+        [TD batch; actor batch] with the online parameters, whose gradients count only the TD
+        rows (``networks.rows_limited``): (g_critic, g_pred, m_c, m_a, g_obs). ``obs`` /
+        ``ab_obs``: the two batches' observations, or with ``feats`` the shared encoder's
+        features (g_obs is then the TD rows' feature cotangent)."""
+        cfg = self.cfg
+        nb = batch.actions.shape[0]
+        net = self._twin_critic(nb)
+        cat = lambda a, b: jnp.concatenate([a, b])
+
+        def joint(critic_params, pred, obs):
+            both = {"feature": cat(obs, ab_obs)} if feats else jax.tree.map(cat, obs, ab_obs)
+            q = net.apply({"params": critic_params}, both, cat(batch.actions, pred))  # [2, 2N]
+            l_c, m_c = losses.td_loss(q[:, :nb], y, batch.valid)
+            l_a, m_a = losses.actor_objective(pred, q[:, nb:].min(0), ab, cfg, lam_q, target)
+            return l_c + l_a, (m_c, m_a)
+
+        (_, (m_c, m_a)), grads = jax.value_and_grad(
+            joint, argnums=(0, 1, 2) if feats else (0, 1), has_aux=True)(state.critic, pred, obs)
+        return grads[0], grads[1], m_c, m_a, grads[2] if feats else None
+
     def _joint_grads_shared(self, state, batch, ab, pred, next_a, f_c, f_ab, f_next, merged,
                             lam_q, target, y):
         """The shared-encoder fused update's joint critic pass: (g_critic, g_pred, g_f_c, m_c,
         m_a)."""
         cfg = self.cfg
         sg = jax.lax.stop_gradient
+        if cfg.joint_pass == "rows":
+            g_c, g_pred, m_c, m_a, g_f = self._joint_rows(
+                state, batch, ab, pred, f_c, f_ab, y, lam_q, target, feats=True)
+            return g_c, g_pred, g_f, m_c, m_a
 
         def joint(critic_params, pred, f_c):
             feats, acts = ([f_c, f_ab, f_next], [batch.actions, pred, next_a]) if merged else \

@@ -174,6 +174,15 @@ class AgentConfig:
     the joint critic forward (stacked with the online twins' two copies) instead of a pass of
     their own before it: one chained GRU forward fewer per update, the same y (gradient stopped)
     and the same gradients. The backward pass then also carries the (zero-cotangent) target copy."""
+    joint_pass: Literal["copies", "rows"] = "copies"
+    """With ``fused_update``: how the joint critic pass scores the TD batch (executed chunks;
+    parameter gradients) and the actor batch (π(s); gradients to the actions only). "copies":
+    the twins vmapped over two stacked parameter sets, the second a stop-gradient copy, so the
+    backward also computes (and then drops) the copy's parameter gradients. "rows": one
+    parameter set on the 2N rows of both batches, each parametrised layer's backward counting
+    only the first N rows for the parameters (``networks.rows_limited``). The same gradients.
+    Needs network.gru_impl 'custom' or 'staged', and with pixels a shared encoder (the pixel
+    encoder has no row-limited form); flax's LayerNorm becomes the 'custom' one."""
     next_action_pass: Literal["joint", "separate"] = "joint"
     """With ``fused_update``: how the actor computes π(s) (which gets a backward pass) and
     π(s_{t+n}) (forward only: it feeds y). "joint": one forward on the rows [s; s_{t+n}], whose
@@ -372,6 +381,16 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          "agent.split_critic_pass=True with agent.target_in_joint_pass=True; allowed: one of them (one splits the joint pass, the other adds a copy to it)")
     need(not (a.target_in_joint_pass and not a.fused_update),
          "agent.target_in_joint_pass=True needs agent.fused_update=True (the sequential update has no joint critic pass)")
+    need(a.joint_pass in ("copies", "rows"), f"agent.joint_pass={a.joint_pass!r}; allowed: 'copies', 'rows'")
+    if a.joint_pass == "rows" and cfg.method == "ac3":
+        need(a.fused_update and not a.target_in_joint_pass and not a.split_critic_pass,
+             "agent.joint_pass='rows' needs agent.fused_update=True, agent.target_in_joint_pass=False "
+             "and agent.split_critic_pass=False (it is a layout of the fused update's two-copy pass)")
+        need(cfg.network.gru_impl in ("custom", "staged"),
+             f"agent.joint_pass='rows' with network.gru_impl={cfg.network.gru_impl!r}; allowed: 'custom', 'staged'")
+        need(cfg.obs == "state" or cfg.network.encoder_sharing != "separate",
+             "agent.joint_pass='rows' with pixels and network.encoder_sharing='separate'; allowed: "
+             "encoder_sharing 'critic' or 'joint' (the pixel encoder has no row-limited backward)")
     need(a.next_action_pass in ("joint", "separate"),
          f"agent.next_action_pass={a.next_action_pass!r}; allowed: 'joint', 'separate'")
     need(cfg.network.ln_impl in ("flax", "custom", "gemm"),

@@ -50,25 +50,93 @@ def _ln_param_grads_gemm(p: jax.Array, dy: jax.Array) -> tuple[jax.Array, jax.Ar
     return out[:f], out[f:]
 
 
+def _rows(param_rows: int) -> slice:
+    """The leading-axis rows that parameter gradients count: all (0) or the first ``param_rows``."""
+    return slice(None) if param_rows == 0 else slice(0, param_rows)
+
+
+def rows_limited(f: Callable, param_rows: int) -> Callable:
+    """``f(x, *params)`` (row-independent along x's leading axis) with a backward whose input
+    cotangent covers every row of x and whose parameter gradients count only its first
+    ``param_rows`` rows (0: all rows, i.e. ``f`` itself). Why (``agent.joint_pass = "rows"``):
+    the joint critic pass scores the TD batch and the actor's π(s) as the rows of one batch;
+    the second half's cotangent must reach the actions (the actor's Q term) but not the
+    critic's parameters, which the stop-gradient copy of the "copies" layout achieved by
+    running the critic on a stacked second parameter set (and computing, then discarding,
+    that set's gradients)."""
+    if param_rows == 0:
+        return f
+
+    @jax.custom_vjp
+    def g(x, *params):
+        return f(x, *params)
+
+    def fwd(x, *params):
+        return f(x, *params), (x, params)
+
+    def bwd(res, dy):
+        x, params = res
+        (dx,) = jax.vjp(lambda x_: f(x_, *params), x)[1](dy)
+        d_params = jax.vjp(lambda *p: f(x[:param_rows], *p), *params)[1](dy[:param_rows])
+        return (dx, *d_params)
+
+    g.defvjp(fwd, bwd)
+    return g
+
+
+class RowDense(nn.Module):
+    """``nn.Dense`` (same parameter names, shapes, initialisers and arithmetic) whose parameter
+    gradients count only the input's first ``param_rows`` rows (``rows_limited``)."""
+
+    features: int
+    use_bias: bool = True
+    dtype: Dtype = jnp.float32
+    param_rows: int = 0
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        params = [self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))]
+        if self.use_bias:
+            params.append(self.param("bias", nn.initializers.zeros, (self.features,)))
+        dt = self.dtype
+
+        def dense(x, kernel, *bias):
+            y = jax.lax.dot_general(x.astype(dt), kernel.astype(dt), (((x.ndim - 1,), (0,)), ((), ())))
+            return y + jnp.reshape(bias[0].astype(dt), (1,) * (y.ndim - 1) + (-1,)) if bias else y
+
+        return rows_limited(dense, self.param_rows)(x, *params)
+
+
+def dense(features: int, name: str, dtype: Dtype = jnp.float32, use_bias: bool = True,
+          param_rows: int = 0) -> nn.Module:
+    """``nn.Dense``, or ``RowDense`` when parameter gradients count only the first
+    ``param_rows`` rows."""
+    if param_rows:
+        return RowDense(features, use_bias, dtype, param_rows, name=name)
+    return nn.Dense(features, use_bias=use_bias, dtype=dtype, name=name)
+
+
 def _make_layer_norm(param_grads: Callable) -> Callable:
     """A LayerNorm over the last axis with a hand-written backward, everything in float32:
     y = (x − mean)·rsqrt(var + eps)·scale + bias, dx by the textbook formula, the parameter
-    gradients by ``param_grads(dy ⊙ x̂, dy)``."""
+    gradients by ``param_grads(dy ⊙ x̂, dy)`` over every row, or over the first ``param_rows``
+    rows of the leading axis (``rows_limited``'s purpose)."""
 
-    @jax.custom_vjp
-    def ln(x, scale, bias):
-        return fwd(x, scale, bias)[0]
+    @partial(jax.custom_vjp, nondiff_argnums=(3,))
+    def ln(x, scale, bias, param_rows=0):
+        return fwd(x, scale, bias, param_rows)[0]
 
-    def fwd(x, scale, bias):
+    def fwd(x, scale, bias, param_rows):
         mean, rstd = _ln_stats(x.astype(jnp.float32))
         xhat = (x.astype(jnp.float32) - mean) * rstd
         return xhat * scale + bias, (xhat, rstd, scale, jnp.zeros((), x.dtype))
 
-    def bwd(res, dy):
+    def bwd(param_rows, res, dy):
         xhat, rstd, scale, like = res  # like: a scalar of x's dtype
         g = dy * scale
         dx = rstd * (g - g.mean(-1, keepdims=True) - xhat * (g * xhat).mean(-1, keepdims=True))
-        d_scale, d_bias = param_grads(dy * xhat, dy)
+        rows = _rows(param_rows)  # the rows whose values the parameters' gradients count
+        d_scale, d_bias = param_grads(dy[rows] * xhat[rows], dy[rows])
         return dx.astype(like.dtype), d_scale, d_bias
 
     ln.defvjp(fwd, bwd)
@@ -94,6 +162,7 @@ class FastLayerNorm(nn.Module):
 
     dtype: Dtype = jnp.float32
     impl: str = "custom"
+    param_rows: int = 0  # > 0: the parameter gradients count only the first param_rows rows
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -101,20 +170,24 @@ class FastLayerNorm(nn.Module):
         scale = self.param("scale", nn.initializers.ones, (f,))
         bias = self.param("bias", nn.initializers.zeros, (f,))
         fn = layer_norm_gemm if self.impl == "gemm" else layer_norm_custom
-        return fn(x, scale, bias).astype(self.dtype)
+        return fn(x, scale, bias, self.param_rows).astype(self.dtype)
 
 
-def layer_norm(dtype: Dtype, name: str, impl: str = "flax") -> nn.Module:
+def layer_norm(dtype: Dtype, name: str, impl: str = "flax", param_rows: int = 0) -> nn.Module:
+    """A LayerNorm of ``impl``. With ``param_rows`` (``rows_limited``) flax's LayerNorm, which has
+    no such backward, is replaced by the "custom" one (same parameters, same values to rounding)."""
     if impl not in LN_IMPLS:
         raise ValueError(f"network.ln_impl must be one of {LN_IMPLS}, got {impl!r}")
-    return nn.LayerNorm(dtype=dtype, name=name) if impl == "flax" else FastLayerNorm(dtype, impl, name=name)
+    if impl == "flax" and not param_rows:
+        return nn.LayerNorm(dtype=dtype, name=name)
+    return FastLayerNorm(dtype, "custom" if impl == "flax" else impl, param_rows, name=name)
 
 
 def mlp_block(x: jax.Array, width: int, name: str, dtype: Dtype = jnp.float32,
-              ln_impl: str = "flax") -> jax.Array:
+              ln_impl: str = "flax", param_rows: int = 0) -> jax.Array:
     """Dense → LayerNorm → SiLU (LayerNorm statistics are always reduced in float32)."""
-    x = nn.Dense(width, dtype=dtype, name=f"{name}_dense")(x)
-    x = layer_norm(dtype, f"{name}_ln", ln_impl)(x)
+    x = dense(width, f"{name}_dense", dtype, param_rows=param_rows)(x)
+    x = layer_norm(dtype, f"{name}_ln", ln_impl, param_rows)(x)
     return nn.silu(x)
 
 
@@ -129,12 +202,13 @@ class StateEncoder(nn.Module):
     feature_dim: int = 512
     keys: Sequence[str] = ("privileged", "proprio")
     dtype: Dtype = jnp.float32
+    param_rows: int = 0  # > 0: parameter gradients from the first param_rows rows only
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
         x = jnp.concatenate([obs[k].astype(jnp.float32) for k in self.keys], axis=-1)
-        x = mlp_block(x, self.hidden, "enc0", self.dtype)
-        x = mlp_block(x, self.feature_dim, "enc1", self.dtype)
+        x = mlp_block(x, self.hidden, "enc0", self.dtype, param_rows=self.param_rows)
+        x = mlp_block(x, self.feature_dim, "enc1", self.dtype, param_rows=self.param_rows)
         return x
 
 
@@ -268,9 +342,14 @@ ENCODER_SHARING = ("separate", "critic", "joint")
 
 
 def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str],
-                 dtype: Dtype = jnp.float32, view_towers: str = "vmap") -> nn.Module:
+                 dtype: Dtype = jnp.float32, view_towers: str = "vmap", param_rows: int = 0) -> nn.Module:
+    """``param_rows`` > 0 (``rows_limited``): state encoders only."""
     if kind == "state":
-        return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys), dtype=dtype)
+        return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys), dtype=dtype,
+                            param_rows=param_rows)
+    if param_rows:
+        raise ValueError("agent.joint_pass='rows' needs state observations or a shared encoder "
+                         "(network.encoder_sharing 'critic' or 'joint')")
     if kind == "pixels":
         return PixelEncoder(hidden=hidden, feature_dim=feature_dim, dtype=dtype, view_towers=view_towers)
     raise ValueError(f"encoder kind must be one of ('state', 'pixels'), got {kind!r}")
@@ -298,24 +377,27 @@ def _gru_forward(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype, k
     return jnp.stack(outs, axis=1), saved
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(3,))
-def gru_recurrence(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype) -> jax.Array:
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def gru_recurrence(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype,
+                   param_rows: int = 0) -> jax.Array:
     """GRU recurrence with a hand-written backward pass (``network.gru_impl = "custom"``).
 
     Same forward as autodiff's; the backward differs only in how it is scheduled: per step one
     elementwise fusion and one [B, 3H]·[3H, H] matmul on the dependent chain, and the recurrent
     weight's gradient as ONE [H, B·C]·[B·C, 3H] matmul after the loop, where reverse-mode
     autodiff of the unrolled loop emits C small weight-gradient matmuls and their sum. The
-    C-step chain of small kernels is what bounds the update's latency (experiments/NOTES.md)."""
+    C-step chain of small kernels is what bounds the update's latency (experiments/NOTES.md).
+    ``param_rows`` > 0: the parameters' gradients count only the first ``param_rows`` rows of
+    the batch (``rows_limited``); xi's cotangent covers every row."""
     return _gru_forward(xi, w_h, b_hn, dtype, keep=False)[0]
 
 
-def _gru_fwd(xi, w_h, b_hn, dtype):
+def _gru_fwd(xi, w_h, b_hn, dtype, param_rows=0):
     out, saved = _gru_forward(xi, w_h, b_hn, dtype, keep=True)
     return out, (saved, w_h)
 
 
-def _gru_bwd(dtype, res, g_out, staged: bool = False):
+def _gru_bwd(dtype, param_rows, res, g_out, staged: bool = False):
     saved, w_h = res
     w_t = w_h.astype(dtype).T  # [3H, H]
     g = jnp.zeros_like(g_out[:, 0], dtype=jnp.float32)
@@ -333,17 +415,21 @@ def _gru_bwd(dtype, res, g_out, staged: bool = False):
         d_ns.append(d_n)
         d_hh.append(hh_t)
         g = g * z + jnp.dot(hh_t.astype(dtype), w_t, preferred_element_type=jnp.float32)
-    return gru_param_grads(jnp.stack([s[0] for s in saved], axis=1), jnp.stack(d_hh[::-1], axis=1),
-                           jnp.stack(d_ns[::-1], axis=1), dtype)
+    rows = _rows(param_rows)
+    return gru_param_grads(jnp.stack([s[0][rows] for s in saved], axis=1), jnp.stack(d_hh[::-1], axis=1),
+                           jnp.stack(d_ns[::-1], axis=1), dtype, param_rows)
 
 
-def gru_param_grads(h_prev: jax.Array, d_hh: jax.Array, d_n: jax.Array, dtype: Dtype):
+def gru_param_grads(h_prev: jax.Array, d_hh: jax.Array, d_n: jax.Array, dtype: Dtype,
+                    param_rows: int = 0):
     """The GRU's gradients from the reverse loop's per-step values (h_prev [B, C, H], d_hh =
     [d_r, d_z, d_a] [B, C, 3H], d_n [B, C, H]): (d_xi, d_w_h, d_b_hn). The input projections'
     gradient differs from d_hh only in the n gate (d_n, not d_n ⊙ r), assembled once after the
-    loop; the recurrent weight's gradient is ONE [H, B·C]·[B·C, 3H] matmul."""
+    loop; the recurrent weight's gradient is ONE [H, B·C]·[B·C, 3H] matmul. ``param_rows`` > 0:
+    h_prev holds only the first param_rows rows, and the parameter gradients count only those."""
     b, c, hd = h_prev.shape
     d_xi = jnp.concatenate([d_hh[..., :2 * hd], d_n], -1)
+    d_hh = d_hh[_rows(param_rows)]
     d_w = jnp.dot(h_prev.reshape(b * c, hd).astype(dtype).T, d_hh.reshape(b * c, -1).astype(dtype),
                   preferred_element_type=jnp.float32)
     d_b = d_hh[..., 2 * hd:].sum((0, 1))
@@ -353,8 +439,9 @@ def gru_param_grads(h_prev: jax.Array, d_hh: jax.Array, d_n: jax.Array, dtype: D
 gru_recurrence.defvjp(_gru_fwd, _gru_bwd)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(3,))
-def gru_recurrence_staged(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype) -> jax.Array:
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def gru_recurrence_staged(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype,
+                          param_rows: int = 0) -> jax.Array:
     """``gru_recurrence`` with each backward step's cotangents behind an optimisation barrier
     (``network.gru_impl = "staged"``): the same values, computed once per step and stored, so
     that the stacks after the loop copy them instead of recomputing them from the forward's
@@ -383,20 +470,24 @@ class ChunkGRU(nn.Module):
     features: int
     dtype: Dtype = jnp.float32
     impl: str = "custom"
+    param_rows: int = 0  # > 0: parameter gradients from the first param_rows rows only
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.impl not in GRU_IMPLS:
             raise ValueError(f"network.gru_impl must be one of {GRU_IMPLS}, got {self.impl!r}")
+        if self.param_rows and self.impl not in ("custom", "staged"):
+            raise ValueError(f"agent.joint_pass='rows' needs network.gru_impl 'custom' or 'staged', "
+                             f"got {self.impl!r}")
         h_dim = self.features
         # All input projections in one matmul: [B, C, 3H] (gates r, z, n).
-        xi = nn.Dense(3 * h_dim, dtype=self.dtype, name="input")(x).astype(jnp.float32)
+        xi = dense(3 * h_dim, "input", self.dtype, param_rows=self.param_rows)(x).astype(jnp.float32)
         w_h = self.param("hidden_kernel", nn.initializers.orthogonal(), (h_dim, 3 * h_dim))
         b_hn = self.param("hidden_bias_n", nn.initializers.zeros, (h_dim,))
         if self.impl == "custom":
-            out = gru_recurrence(xi, w_h, b_hn, self.dtype)
+            out = gru_recurrence(xi, w_h, b_hn, self.dtype, self.param_rows)
         elif self.impl == "staged":
-            out = gru_recurrence_staged(xi, w_h, b_hn, self.dtype)
+            out = gru_recurrence_staged(xi, w_h, b_hn, self.dtype, self.param_rows)
         elif self.impl == "pallas":  # one Pallas kernel per step (ac3_jax/gru_pallas.py)
             from ac3_jax.gru_pallas import gru_recurrence_pallas
 
@@ -447,24 +538,28 @@ class ChunkCritic(nn.Module):
     dtype: Dtype = jnp.float32
     gru_impl: str = "custom"
     ln_impl: str = "flax"
+    param_rows: int = 0
+    """> 0: the parameters' gradients count only the batch's first param_rows rows, the input
+    cotangents every row (``rows_limited``; the encoder must be built with the same value):
+    ``agent.joint_pass = "rows"``."""
 
     @nn.compact
     def __call__(self, obs: Obs, actions: jax.Array) -> jax.Array:  # actions [B, C, A]
-        dt = self.dtype
+        dt, pr = self.dtype, self.param_rows
         feat = self.encoder(obs)
         step_emb = self.param(
             "step_embed", nn.initializers.normal(0.02), (self.chunk_len, self.hidden)
         )
         x = (
-            nn.Dense(self.hidden, dtype=dt, name="in_feat")(feat)[:, None, :]
-            + nn.Dense(self.hidden, use_bias=False, dtype=dt, name="in_act")(actions)
-            + step_emb[None].astype(dt)
+            dense(self.hidden, "in_feat", dt, param_rows=pr)(feat)[:, None, :]
+            + dense(self.hidden, "in_act", dt, use_bias=False, param_rows=pr)(actions)
         )
-        x = nn.silu(layer_norm(dt, "in_ln", self.ln_impl)(x))
-        x = mlp_block(x, self.hidden, "mlp1", dt, self.ln_impl)
-        h = ChunkGRU(self.gru, dt, self.gru_impl, name="gru")(x)
+        x = rows_limited(lambda x, e: x + e[None].astype(dt), pr)(x, step_emb)
+        x = nn.silu(layer_norm(dt, "in_ln", self.ln_impl, pr)(x))
+        x = mlp_block(x, self.hidden, "mlp1", dt, self.ln_impl, pr)
+        h = ChunkGRU(self.gru, dt, self.gru_impl, pr, name="gru")(x)
         # The Q head reads the last hidden state in float32.
-        return nn.Dense(1, name="q")(h[:, -1].astype(jnp.float32))[:, 0]  # f32 [B]
+        return dense(1, "q", param_rows=pr)(h[:, -1].astype(jnp.float32))[:, 0]  # f32 [B]
 
 
 class TwinCritic(nn.Module):

@@ -226,6 +226,77 @@ def test_separate_next_action_pass_gives_the_same_gradients(encoder_sharing, own
     assert 2 * N in joint_rows and 2 * N not in sep_rows and N in sep_rows
 
 
+@pytest.mark.parametrize("encoder_sharing", ["separate", "critic", "joint"])
+@pytest.mark.parametrize("own_actor_batch", [False, True])
+def test_rows_joint_pass_gives_the_same_gradients(encoder_sharing, own_actor_batch):
+    """agent.joint_pass='rows': the TD batch and the actor batch as the rows of ONE twin-critic
+    pass with the online parameters, the parameter gradients counting the TD rows only, give
+    the two-copy pass's gradients and metrics; the critic's parameters are no longer stacked
+    into copies (no [2, 2, ...] parameter tensors in the program)."""
+    kw, rows, state, batch, ab, key, _ = _fused_grads_match(
+        dict(joint_pass="rows"), encoder_sharing, own_actor_batch, 17, 7, None)
+
+    def max_param_rank(agent):  # the largest rank of the GRU's recurrent weight in the program
+        jx = jax.make_jaxpr(agent.fused_grads)(state, batch, key, ab)
+        ranks = []
+
+        def walk(jaxpr):
+            for e in jaxpr.eqns:
+                for v in e.outvars:
+                    if v.aval.shape[-2:] == (16, 48):
+                        ranks.append(len(v.aval.shape))
+                for sub in jax.extend.core.jaxprs_in_params(e.params):
+                    walk(sub)
+        walk(jx.jaxpr)
+        return max(ranks)
+    assert max_param_rank(_agent(**kw)) == 4 and max_param_rank(rows) == 3  # [copies, twins, ...]
+
+
+def test_rows_limited_param_grads_match_numpy():
+    """networks.rows_limited: the input's cotangent over every row, the parameters' gradient
+    over the first n rows only (a NumPy Dense), and the GRU's param_rows likewise (against
+    jax.grad of the unrolled loop on the first rows)."""
+    from ac3_jax import networks
+    x = jax.random.normal(jax.random.PRNGKey(0), (5, 3, 4))
+    w = jax.random.normal(jax.random.PRNGKey(1), (4, 2))
+    dy = jax.random.normal(jax.random.PRNGKey(2), (5, 3, 2))
+    f = networks.rows_limited(lambda x, w: x @ w, 2)
+    y, vjp = jax.vjp(f, x, w)
+    dx, dw = vjp(dy)
+    xn, wn, dyn = (np.asarray(a, np.float64) for a in (x, w, dy))
+    np.testing.assert_allclose(y, xn @ wn, rtol=1e-5)
+    np.testing.assert_allclose(dx, dyn @ wn.T, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(dw, np.einsum("bci,bco->io", xn[:2], dyn[:2]), rtol=1e-5, atol=1e-6)
+    xi = jax.random.normal(jax.random.PRNGKey(3), (5, 3, 12))
+    wh = jax.random.normal(jax.random.PRNGKey(4), (4, 12)) * 0.5
+    bh = jax.random.normal(jax.random.PRNGKey(5), (4,))
+    g = jax.random.normal(jax.random.PRNGKey(6), (5, 3, 4))
+    loss = lambda fn: (lambda *a: (fn(*a) * g[: a[0].shape[0]]).sum())
+    plain = lambda xi, wh, bh: networks._gru_forward(xi, wh, bh, jnp.float32, False)[0]
+    rows_fn = lambda xi, wh, bh: networks.gru_recurrence(xi, wh, bh, jnp.float32, 2)
+    d_rows = jax.grad(loss(rows_fn), (0, 1, 2))(xi, wh, bh)
+    d_all = jax.grad(loss(plain), (0, 1, 2))(xi, wh, bh)
+    d_first = jax.grad(loss(plain), (1, 2))(xi[:2], wh, bh)
+    np.testing.assert_allclose(d_rows[0], d_all[0], rtol=1e-5, atol=1e-6)
+    for got, ref in zip(d_rows[1:], d_first):
+        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(d_rows[1], d_all[1])
+
+
+def test_bad_joint_pass_is_refused():
+    from ac3_jax.config import TrainConfig, validate
+    with pytest.raises(ValueError, match="agent.joint_pass='stacked'; allowed: 'copies', 'rows'"):
+        validate(TrainConfig(agent=AgentConfig(joint_pass="stacked")))
+    with pytest.raises(ValueError, match="agent.joint_pass='rows' needs agent.fused_update"):
+        validate(TrainConfig(agent=AgentConfig(joint_pass="rows", target_in_joint_pass=True)))
+    with pytest.raises(ValueError, match="joint_pass='rows' with network.gru_impl='pallas'"):
+        validate(TrainConfig(agent=AgentConfig(joint_pass="rows"), network=NetworkConfig(gru_impl="pallas")))
+    with pytest.raises(ValueError, match="joint_pass='rows' with pixels"):
+        validate(TrainConfig(obs="pixels", agent=AgentConfig(joint_pass="rows"),
+                             network=NetworkConfig(encoder_sharing="separate")))
+    validate(TrainConfig(agent=AgentConfig(joint_pass="rows")))
+
+
 def test_bad_next_action_pass_is_refused():
     from ac3_jax.config import TrainConfig, validate
     with pytest.raises(ValueError, match="agent.next_action_pass='both'; allowed: 'joint', 'separate'"):
