@@ -104,6 +104,7 @@ def time_updates(trainer: Trainer, ts, const, n_updates: int, repeats: int, seed
 
 VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_joint_pass": ("true", "false"),
                    "agent.side_streams": ("true", "false"), "agent.split_critic_pass": ("true", "false"),
+                   "agent.joint_pass": ("copies", "rows"), "agent.next_action_pass": ("joint", "separate"),
                    # TrainConfig.presample_block; must divide --updates (the timed scan's length)
                    "train.presample_block": ("0", "8", "25", "50", "100", "200"),
                    "train.augment_impl": ("pad", "gather"),  # RandomShift's implementation
