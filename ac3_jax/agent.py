@@ -113,6 +113,7 @@ class Agent:
         self.cfg = agent_cfg
         self.net_cfg = net_cfg
         self.action_size = action_size
+        self.obs_kind = obs_kind
         self.use_critic = use_critic
         C, H = agent_cfg.chunk_len, net_cfg.hidden
         dt = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[net_cfg.dtype]
@@ -283,7 +284,7 @@ class Agent:
             (g_a,) = actor_pull(g_pred)
             return g_c, g_a, {**m_c, **m_a}
 
-        if cfg.joint_pass == "rows":
+        if self._rows_pass():
             g_c, g_pred, m_c, m_a = self._joint_rows(
                 state, batch, ab, pred, batch.obs, ab.obs, y, lam_q, target)[:4]
             (g_a,) = actor_pull(g_pred)
@@ -400,6 +401,14 @@ class Agent:
             g_enc = jax.tree.map(jnp.add, g_enc, g_enc_a)
         return g_c, {**g_trunk, "encoder": g_enc}, {**m_c, **m_a}
 
+    def _rows_pass(self) -> bool:
+        """Whether the fused update's joint pass takes the "rows" layout (``cfg.joint_pass``):
+        asked for, and the pass is the two-copy one with a row-limited form."""
+        c, net = self.cfg, self.net_cfg
+        return (c.joint_pass == "rows" and not c.target_in_joint_pass and not c.split_critic_pass
+                and net.gru_impl in ("custom", "staged")
+                and (self.shared_encoder or self.obs_kind == "state"))
+
     def _joint_rows(self, state, batch, ab, pred, obs, ab_obs, y, lam_q, target, feats=False):
         """``cfg.joint_pass = "rows"``: the joint critic pass as ONE twin-critic pass on the rows
         [TD batch; actor batch] with the online parameters, whose gradients count only the TD
@@ -428,7 +437,7 @@ class Agent:
         m_a)."""
         cfg = self.cfg
         sg = jax.lax.stop_gradient
-        if cfg.joint_pass == "rows":
+        if self._rows_pass():
             g_c, g_pred, m_c, m_a, g_f = self._joint_rows(
                 state, batch, ab, pred, f_c, f_ab, y, lam_q, target, feats=True)
             return g_c, g_pred, g_f, m_c, m_a

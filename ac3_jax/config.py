@@ -174,22 +174,27 @@ class AgentConfig:
     the joint critic forward (stacked with the online twins' two copies) instead of a pass of
     their own before it: one chained GRU forward fewer per update, the same y (gradient stopped)
     and the same gradients. The backward pass then also carries the (zero-cotangent) target copy."""
-    joint_pass: Literal["copies", "rows"] = "copies"
+    joint_pass: Literal["copies", "rows"] = "rows"
     """With ``fused_update``: how the joint critic pass scores the TD batch (executed chunks;
-    parameter gradients) and the actor batch (π(s); gradients to the actions only). "copies":
-    the twins vmapped over two stacked parameter sets, the second a stop-gradient copy, so the
-    backward also computes (and then drops) the copy's parameter gradients. "rows": one
-    parameter set on the 2N rows of both batches, each parametrised layer's backward counting
-    only the first N rows for the parameters (``networks.rows_limited``). The same gradients.
-    Needs network.gru_impl 'custom' or 'staged', and with pixels a shared encoder (the pixel
-    encoder has no row-limited form); flax's LayerNorm becomes the 'custom' one."""
-    next_action_pass: Literal["joint", "separate"] = "joint"
+    parameter gradients) and the actor batch (π(s); gradients to the actions only). "rows"
+    (the default since 2026-12-24): one parameter set on the 2N rows of both batches, each
+    parametrised layer's backward counting only the first N rows for the parameters
+    (``networks.rows_limited``). "copies": the twins vmapped over two stacked parameter sets,
+    the second a stop-gradient copy, so the backward also computed (and then dropped) the
+    copy's parameter gradients. The same gradients (tested); "rows" ran 391.3 updates/s
+    against 362.2 on an H200 (paper preset, batch 256, experiments/results/rows_2026-12-24).
+    "rows" applies where the pass has two copies of the online twins and a row-limited form:
+    network.gru_impl 'custom' or 'staged', state observations or a shared encoder, neither
+    target_in_joint_pass nor split_critic_pass; elsewhere the pass is "copies". With "rows"
+    the critic's encoder uses the 'custom' LayerNorm where network.ln_impl is 'flax'."""
+    next_action_pass: Literal["joint", "separate"] = "separate"
     """With ``fused_update``: how the actor computes π(s) (which gets a backward pass) and
-    π(s_{t+n}) (forward only: it feeds y). "joint": one forward on the rows [s; s_{t+n}], whose
-    backward then also runs over the s_{t+n} rows with a zero cotangent, i.e. the actor's whole
-    backward (GRU chain, stacks, LayerNorms) on twice the rows it needs. "separate": π(s) with
-    its backward and π(s_{t+n}) in a forward of its own: one more chained GRU forward, a
-    backward on half the rows. The same values (row-independent networks) and gradients."""
+    π(s_{t+n}) (forward only: it feeds y). "separate" (the default since 2026-12-24): π(s) with
+    its backward and π(s_{t+n}) in a forward of its own. "joint": one forward on the rows
+    [s; s_{t+n}], whose backward then also ran over the s_{t+n} rows with a zero cotangent, the
+    actor's whole backward on twice the rows it needs. The same values and gradients (tested);
+    "separate" ran 382.1 updates/s against 362.2 on an H200, and with joint_pass = rows 416.7
+    (experiments/results/rows_2026-12-24)."""
     side_streams: bool = False
     """With ``fused_update``: run the target twins' forward (y) and the critic's optimiser step
     with the soft target update on side GPU streams (XLA stream annotation, ac3_jax/streams.py),
@@ -382,15 +387,6 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(not (a.target_in_joint_pass and not a.fused_update),
          "agent.target_in_joint_pass=True needs agent.fused_update=True (the sequential update has no joint critic pass)")
     need(a.joint_pass in ("copies", "rows"), f"agent.joint_pass={a.joint_pass!r}; allowed: 'copies', 'rows'")
-    if a.joint_pass == "rows" and cfg.method == "ac3":
-        need(a.fused_update and not a.target_in_joint_pass and not a.split_critic_pass,
-             "agent.joint_pass='rows' needs agent.fused_update=True, agent.target_in_joint_pass=False "
-             "and agent.split_critic_pass=False (it is a layout of the fused update's two-copy pass)")
-        need(cfg.network.gru_impl in ("custom", "staged"),
-             f"agent.joint_pass='rows' with network.gru_impl={cfg.network.gru_impl!r}; allowed: 'custom', 'staged'")
-        need(cfg.obs == "state" or cfg.network.encoder_sharing != "separate",
-             "agent.joint_pass='rows' with pixels and network.encoder_sharing='separate'; allowed: "
-             "encoder_sharing 'critic' or 'joint' (the pixel encoder has no row-limited backward)")
     need(a.next_action_pass in ("joint", "separate"),
          f"agent.next_action_pass={a.next_action_pass!r}; allowed: 'joint', 'separate'")
     need(cfg.network.ln_impl in ("flax", "custom", "gemm"),

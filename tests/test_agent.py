@@ -156,13 +156,15 @@ def test_shared_encoder_gradients_equal_their_definition(own_actor_batch, sharin
         assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
 
 
-def _fused_grads_match(option, encoder_sharing, own_actor_batch, batch_seed, key_seed, metric_keys):
+def _fused_grads_match(option, encoder_sharing, own_actor_batch, batch_seed, key_seed, metric_keys,
+                       base_option=None):
     """Assert that the fused update's gradients and metrics (``metric_keys``; None: all) with the
-    agent options ``option`` equal the default joint pass's, on a target critic unlike the online
-    one (so reading the wrong parameters shows). Returns what the caller checks further:
-    (common agent kwargs, the optioned agent, state, batch, actor batch, key, its fused_grads)."""
+    agent options ``option`` equal the default joint pass's (or ``base_option``'s), on a target
+    critic unlike the online one (so reading the wrong parameters shows). Returns what the
+    caller checks further: (common agent kwargs, the optioned agent, state, batch, actor batch,
+    key, its fused_grads)."""
     kw = dict(encoder_sharing=encoder_sharing, actor_batch="success" if own_actor_batch else "shared")
-    base, other = _agent(**kw), _agent(**option, **kw)
+    base, other = _agent(**(base_option or {}), **kw), _agent(**option, **kw)
     batch = _batch(jax.random.PRNGKey(batch_seed))
     ab = (_batch(jax.random.PRNGKey(batch_seed + 1)).replace(success=jnp.ones((N,), bool))
           if own_actor_batch else None)
@@ -206,7 +208,8 @@ def test_separate_next_action_pass_gives_the_same_gradients(encoder_sharing, own
     own give the joint [s; s'] pass's gradients and metrics, and no actor matmul runs on the
     2N rows any more (the joint pass's backward carried zeros for the s' half)."""
     kw, sep, state, batch, ab, key, _ = _fused_grads_match(
-        dict(next_action_pass="separate"), encoder_sharing, own_actor_batch, 13, 5, None)
+        dict(next_action_pass="separate"), encoder_sharing, own_actor_batch, 13, 5, None,
+        base_option=dict(next_action_pass="joint"))
 
     def actor_dot_rows(agent):  # lhs rows of the un-batched GRU step matmuls (h·W_h forward,
         # [d_r, d_z, d_a]·W_hᵀ backward; gru = 16): the actor's (the critics' are vmapped)
@@ -222,7 +225,7 @@ def test_separate_next_action_pass_gives_the_same_gradients(encoder_sharing, own
                     walk(sub)
         walk(jx.jaxpr)
         return rows
-    joint_rows, sep_rows = actor_dot_rows(_agent(**kw)), actor_dot_rows(sep)
+    joint_rows, sep_rows = actor_dot_rows(_agent(next_action_pass="joint", **kw)), actor_dot_rows(sep)
     assert 2 * N in joint_rows and 2 * N not in sep_rows and N in sep_rows
 
 
@@ -234,7 +237,8 @@ def test_rows_joint_pass_gives_the_same_gradients(encoder_sharing, own_actor_bat
     the two-copy pass's gradients and metrics; the critic's parameters are no longer stacked
     into copies (no [2, 2, ...] parameter tensors in the program)."""
     kw, rows, state, batch, ab, key, _ = _fused_grads_match(
-        dict(joint_pass="rows"), encoder_sharing, own_actor_batch, 17, 7, None)
+        dict(joint_pass="rows"), encoder_sharing, own_actor_batch, 17, 7, None,
+        base_option=dict(joint_pass="copies"))
 
     def max_param_rank(agent):  # the largest rank of the GRU's recurrent weight in the program
         jx = jax.make_jaxpr(agent.fused_grads)(state, batch, key, ab)
@@ -249,7 +253,7 @@ def test_rows_joint_pass_gives_the_same_gradients(encoder_sharing, own_actor_bat
                     walk(sub)
         walk(jx.jaxpr)
         return max(ranks)
-    assert max_param_rank(_agent(**kw)) == 4 and max_param_rank(rows) == 3  # [copies, twins, ...]
+    assert max_param_rank(_agent(joint_pass="copies", **kw)) == 4 and max_param_rank(rows) == 3  # [copies, twins, ...]
 
 
 def test_rows_limited_param_grads_match_numpy():
@@ -283,18 +287,19 @@ def test_rows_limited_param_grads_match_numpy():
     assert not np.allclose(d_rows[1], d_all[1])
 
 
-def test_bad_joint_pass_is_refused():
+def test_bad_joint_pass_is_refused_and_rows_applies_where_it_can():
     from ac3_jax.config import TrainConfig, validate
     with pytest.raises(ValueError, match="agent.joint_pass='stacked'; allowed: 'copies', 'rows'"):
         validate(TrainConfig(agent=AgentConfig(joint_pass="stacked")))
-    with pytest.raises(ValueError, match="agent.joint_pass='rows' needs agent.fused_update"):
-        validate(TrainConfig(agent=AgentConfig(joint_pass="rows", target_in_joint_pass=True)))
-    with pytest.raises(ValueError, match="joint_pass='rows' with network.gru_impl='pallas'"):
-        validate(TrainConfig(agent=AgentConfig(joint_pass="rows"), network=NetworkConfig(gru_impl="pallas")))
-    with pytest.raises(ValueError, match="joint_pass='rows' with pixels"):
-        validate(TrainConfig(obs="pixels", agent=AgentConfig(joint_pass="rows"),
-                             network=NetworkConfig(encoder_sharing="separate")))
-    validate(TrainConfig(agent=AgentConfig(joint_pass="rows")))
+    validate(TrainConfig(agent=AgentConfig(joint_pass="rows", target_in_joint_pass=True)))
+    assert _agent()._rows_pass() and not _agent(joint_pass="copies")._rows_pass()
+    assert not _agent(target_in_joint_pass=True)._rows_pass()
+    assert not _agent(split_critic_pass=True)._rows_pass()
+    pallas = Agent(A, "state", ("privileged", "proprio"), AgentConfig(chunk_len=C, nstep=n, batch_size=N),
+                   NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, gru_impl="pallas"))
+    assert not pallas._rows_pass()
+    pix = lambda sharing: Agent(A, "pixels", (), AgentConfig(), NetworkConfig(encoder_sharing=sharing))
+    assert not pix("separate")._rows_pass() and pix("joint")._rows_pass()
 
 
 def test_bad_next_action_pass_is_refused():
