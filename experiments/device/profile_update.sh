@@ -5,11 +5,11 @@
 # summed kernel time, the time some stream is busy, the idle time between kernels, time by
 # op_name scope and by kernel kind, the host's launch calls). Until 2026-12-24 every statement
 # of where the 3.3 ms go was a launch count from the HLO and a subtraction (NOTES, "Trainer").
-# Rows: the default at batch 256 and 1024, and at 256 with π(s') in a forward of its own
-# (agent.next_action_pass = separate: the joint [s; s'] actor pass's backward runs on twice the
-# rows it needs, the s' half with a zero cotangent), and the GRU backward with its per-step
-# cotangents materialised behind optimisation barriers (network.gru_impl = staged: do the
-# critic's ≈ 125-µs stack fusions recompute them from the residuals?). One process for the 256 rows, one for
+# Rows: the default at batch 256 and 1024, and at 256 the layout before 2026-12-24 (session 40:
+# agent.joint_pass = copies, the stop-gradient parameter copy in the joint critic pass, and
+# agent.next_action_pass = joint, the actor's backward over [s; s'] rows; +15 % together on an
+# H200, results/rows_2026-12-24). (network.gru_impl = staged was timed there: slower, and the
+# critic's backward stack fusion as slow, so it does not recompute.) One process for the 256 rows, one for
 # 1024, then the LayerNorm-backward bench; the traces stay in /tmp (only the JSON comes back).
 # Usage (on the device, after the PREFIX line, inside .snap/): experiments/device/profile_update.sh
 set -u
@@ -17,13 +17,13 @@ set -u
 export PYTHONUNBUFFERED=1
 t=${AC3_T1:-260}
 timeout "$t" python3 experiments/bench/train_throughput.py --no-iteration --updates 200 --repeats 3 \
-  --batch-sizes 256 --variants bfloat16:fused bfloat16:fused:agent.next_action_pass=separate \
-  bfloat16:fused:network.gru_impl=staged --dump-hlo /tmp/hlo256 \
+  --batch-sizes 256 --variants bfloat16:fused bfloat16:fused:agent.joint_pass=copies,agent.next_action_pass=joint \
+  --dump-hlo /tmp/hlo256 \
   --profile /tmp/prof256 --out "$OUT/profile_256.json" > "$OUT/profile_256.log" 2>&1
 echo "profile 256 rc=$? at $SECONDS s"; tail -c 1500 "$OUT/profile_256.log"
-# The optimised HLO of the default and of staged (≈ 4 MB of text each, ≈ 0.5 MB compressed): what
-# the slow stack fusions compute, read off the device (2026-12-24 it was only a hypothesis that
-# they recompute each step's cotangents from the residuals).
+# The optimised HLO of both rows (≈ 4 MB of text each, ≈ 0.5 MB compressed): what the critic's
+# slow backward stack fusion (≈ 120 µs, whether its inputs are materialised or not) computes,
+# and which 16 kernels the unnamed command buffer runs, read off the device.
 tar czf "$OUT/hlo256.tgz" -C /tmp/hlo256 . 2>/dev/null; ls -la "$OUT/hlo256.tgz" 2>/dev/null
 timeout "${AC3_T2:-120}" python3 experiments/bench/train_throughput.py --no-iteration --updates 100 \
   --repeats 2 --batch-sizes 1024 --variants bfloat16:fused \
