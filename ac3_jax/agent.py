@@ -406,7 +406,7 @@ class Agent:
         asked for, and the pass is the two-copy one with a row-limited form."""
         c, net = self.cfg, self.net_cfg
         return (c.joint_pass == "rows" and not c.target_in_joint_pass and not c.split_critic_pass
-                and net.gru_impl in ("custom", "staged")
+                and net.gru_impl in networks.ROWS_GRU_IMPLS
                 and (self.shared_encoder or self.obs_kind == "state"))
 
     def _joint_rows(self, state, batch, ab, pred, obs, ab_obs, y, lam_q, target, feats=False):

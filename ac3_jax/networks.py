@@ -456,7 +456,55 @@ def gru_recurrence_staged(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype:
 
 gru_recurrence_staged.defvjp(_gru_fwd, partial(_gru_bwd, staged=True))
 
-GRU_IMPLS = ("autodiff", "custom", "staged", "pallas")
+
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def gru_recurrence_onestack(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype,
+                            param_rows: int = 0) -> jax.Array:
+    """``gru_recurrence`` whose backward stacks one full-size array instead of three
+    (``network.gru_impl = "onestack"``; issue 3, 2026-12-24). "custom" stacks the step
+    cotangents d_hh = [d_r, d_z, d_a] and d_n over all rows ([B, C, 3H] and [B, C, H]) and then
+    builds d_xi = [d_r, d_z, d_n] from them, a second [B, C, 3H] array: in the critic's joint
+    pass (1024 rows with the twins) that is ≈ 230 MB written and as much read, and the two
+    fusions took 122 + 81.5 µs of the 2394-µs update on an H200 (results/rows_2026-12-24).
+    Here the loop stacks d_xi directly and, for the parameter rows only, d_a; the recurrent
+    weight's gradient is two matmuls, h_prevᵀ·d_xi[..., :2H] and h_prevᵀ·d_a. Same values."""
+    return _gru_forward(xi, w_h, b_hn, dtype, keep=False)[0]
+
+
+def _gru_bwd_onestack(dtype, param_rows, res, g_out):
+    saved, w_h = res
+    w_t = w_h.astype(dtype).T  # [3H, H]
+    rows = _rows(param_rows)
+    g = jnp.zeros_like(g_out[:, 0], dtype=jnp.float32)
+    d_xs, d_as = [], []
+    for t in reversed(range(len(saved))):
+        h_prev, r, z, n, a = saved[t]
+        g = g + g_out[:, t].astype(jnp.float32)
+        d_n = g * (1.0 - z) * (1.0 - n * n)
+        d_z = g * (h_prev - n) * z * (1.0 - z)
+        d_r = d_n * a * r * (1.0 - r)
+        d_a = d_n * r
+        d_xs.append(jnp.concatenate([d_r, d_z, d_n], -1))
+        d_as.append(d_a[rows])
+        hh_t = jnp.concatenate([d_r, d_z, d_a], -1)
+        g = g * z + jnp.dot(hh_t.astype(dtype), w_t, preferred_element_type=jnp.float32)
+    d_xi = jnp.stack(d_xs[::-1], axis=1)  # [B, C, 3H]
+    d_a = jnp.stack(d_as[::-1], axis=1)  # [P, C, H]
+    h_prev = jnp.stack([s[0][rows] for s in saved], axis=1)  # [P, C, H]
+    p, c, hd = h_prev.shape
+    hp = h_prev.reshape(p * c, hd).astype(dtype).T
+    d_rz = d_xi[rows][..., :2 * hd].reshape(p * c, 2 * hd).astype(dtype)
+    d_w = jnp.concatenate([
+        jnp.dot(hp, d_rz, preferred_element_type=jnp.float32),
+        jnp.dot(hp, d_a.reshape(p * c, hd).astype(dtype), preferred_element_type=jnp.float32)], -1)
+    return d_xi, d_w, d_a.sum((0, 1))
+
+
+gru_recurrence_onestack.defvjp(_gru_fwd, _gru_bwd_onestack)
+
+GRU_IMPLS = ("autodiff", "custom", "staged", "onestack", "pallas")
+# The implementations with a hand-written backward that honours ``param_rows``.
+ROWS_GRU_IMPLS = ("custom", "staged", "onestack")
 
 
 class ChunkGRU(nn.Module):
@@ -476,8 +524,8 @@ class ChunkGRU(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.impl not in GRU_IMPLS:
             raise ValueError(f"network.gru_impl must be one of {GRU_IMPLS}, got {self.impl!r}")
-        if self.param_rows and self.impl not in ("custom", "staged"):
-            raise ValueError(f"agent.joint_pass='rows' needs network.gru_impl 'custom' or 'staged', "
+        if self.param_rows and self.impl not in ROWS_GRU_IMPLS:
+            raise ValueError(f"agent.joint_pass='rows' needs network.gru_impl in {ROWS_GRU_IMPLS}, "
                              f"got {self.impl!r}")
         h_dim = self.features
         # All input projections in one matmul: [B, C, 3H] (gates r, z, n).
@@ -488,6 +536,8 @@ class ChunkGRU(nn.Module):
             out = gru_recurrence(xi, w_h, b_hn, self.dtype, self.param_rows)
         elif self.impl == "staged":
             out = gru_recurrence_staged(xi, w_h, b_hn, self.dtype, self.param_rows)
+        elif self.impl == "onestack":
+            out = gru_recurrence_onestack(xi, w_h, b_hn, self.dtype, self.param_rows)
         elif self.impl == "pallas":  # one Pallas kernel per step (ac3_jax/gru_pallas.py)
             from ac3_jax.gru_pallas import gru_recurrence_pallas
 

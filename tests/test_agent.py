@@ -479,17 +479,20 @@ def test_padded_window_gives_the_same_target_and_diagnostics():
     assert float(diag_c["q/grad_tail"]) == 0.0  # n = C: no tail
 
 
-@pytest.mark.parametrize("option", ["gru_impl", "gru_impl_pallas", "gru_impl_staged", "flat_optimizer"])
+@pytest.mark.parametrize("option", ["gru_impl", "gru_impl_pallas", "gru_impl_staged", "gru_impl_onestack",
+                                    "flat_optimizer"])
 def test_speed_options_give_the_same_update(option):
     """network.gru_impl="custom" (hand-written GRU backward) against "autodiff", "pallas" (one
-    Pallas kernel per GRU step; Pallas' interpreter here) and "staged" against "custom", and
+    Pallas kernel per GRU step; Pallas' interpreter here), "staged" and "onestack" against "custom" (with
+    the default joint_pass = rows, so their param_rows path too), and
     agent.flat_optimizer (optax.flatten) change how the update is computed, not what: one update
     from the same state and batch gives the same parameters."""
     batch = _batch(jax.random.PRNGKey(5))
     key = jax.random.PRNGKey(6)
     if option.startswith("gru_impl"):
         cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=0.5)
-        impls = {"gru_impl_pallas": ("custom", "pallas"), "gru_impl_staged": ("custom", "staged")}.get(
+        impls = {"gru_impl_pallas": ("custom", "pallas"), "gru_impl_staged": ("custom", "staged"),
+                 "gru_impl_onestack": ("custom", "onestack")}.get(
             option, ("autodiff", "custom"))
         base, other = (Agent(A, "state", ("privileged", "proprio"), cfg,
                              NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, gru_impl=impl))
@@ -510,7 +513,7 @@ def test_speed_options_give_the_same_update(option):
 
 def test_bad_gru_impl_is_refused():
     from ac3_jax.config import TrainConfig, validate
-    with pytest.raises(ValueError, match="network.gru_impl.*'autodiff', 'custom', 'staged', 'pallas'"):
+    with pytest.raises(ValueError, match="network.gru_impl.*'autodiff', 'custom', 'staged', 'onestack'"):
         validate(TrainConfig(network=NetworkConfig(gru_impl="cudnn")))
 
 

@@ -186,6 +186,41 @@ def test_staged_gru_gives_custom_grus_values(dt):
     assert hlo["staged"].count("optimization_barrier") == x.shape[2]  # one per backward step
 
 
+@pytest.mark.parametrize("param_rows", [0, 3])
+@pytest.mark.parametrize("dt", [jnp.float32, jnp.bfloat16])
+def test_onestack_gru_gives_custom_grus_values(dt, param_rows):
+    """network.gru_impl="onestack" stacks d_xi (and d_a on the parameter rows) in its backward
+    instead of custom's d_hh, d_n and the d_xi built from them: the same gradients of xi, the
+    recurrent weight and b_hn, with all rows and with the parameters' gradients limited to the
+    first rows (agent.joint_pass = rows), and at param_rows = 0 those of JAX's autodiff."""
+    b, c, hd = 5, 4, 16
+    k = jax.random.split(jax.random.PRNGKey(11), 4)
+    xi = jax.random.normal(k[0], (b, c, 3 * hd))
+    w = 0.3 * jax.random.normal(k[1], (hd, 3 * hd))
+    bn = 0.1 * jax.random.normal(k[2], (hd,))
+    w_out = jax.random.normal(k[3], (b, c, hd))
+    f = {"custom": networks.gru_recurrence, "onestack": networks.gru_recurrence_onestack}
+
+    def loss(impl):
+        return lambda x, ww, bb: (f[impl](x, ww, bb, dt, param_rows).astype(jnp.float32) * w_out).sum()
+
+    g = {impl: jax.jit(jax.grad(loss(impl), (0, 1, 2)))(xi, w, bn) for impl in f}
+    if param_rows == 0:
+        ga = jax.grad(lambda x, ww, bb: (networks._gru_forward(x, ww, bb, dt, False)[0] * w_out).sum(),
+                      (0, 1, 2))(xi, w, bn)
+    for i, (a, o) in enumerate(zip(g["custom"], g["onestack"])):
+        assert a.dtype == o.dtype == jnp.float32 and a.shape == o.shape
+        tol = 1e-5 if dt == jnp.float32 else 2e-2
+        scale = float(jnp.abs(a).max() + 1)
+        np.testing.assert_allclose(o, a, atol=tol * scale)
+        if param_rows == 0:
+            np.testing.assert_allclose(o, ga[i], atol=(1e-5 if dt == jnp.float32 else 5e-2) * scale)
+    if param_rows:  # the parameters' gradients really are limited: not those of all rows
+        full = jax.grad((lambda x, ww, bb: (networks.gru_recurrence(
+            x, ww, bb, dt).astype(jnp.float32) * w_out).sum()), (1,))(xi, w, bn)[0]
+        assert float(jnp.abs(full - g["onestack"][1]).max()) > 1e-3
+
+
 def test_pixel_view_towers_loop_equals_vmap():
     """network.view_towers="loop" (a conv per camera) has vmap's parameter tree and, given the
     same parameters, its outputs and gradients."""
