@@ -132,3 +132,12 @@ def test_train_group_variants_keep_their_types():
     assert extra["train"] == {"augment_impl": "gather", "presample_block": 25}
     with pytest.raises(SystemExit, match=r"train.augment_impl='roll'.*allowed: pad, gather"):
         parse_variant("bfloat16:fused:train.augment_impl=roll")
+
+
+def test_no_update_only_with_no_iteration_is_refused():
+    """``--no-update-only`` skips the rows and ``--no-iteration`` the iteration: both at once
+    would time nothing, and the script says so instead of writing an empty result."""
+    cmd = [sys.executable, str(ROOT / "experiments/bench/train_throughput.py"), *SMALL, "--no-update-only"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert p.returncode == 2 and "--no-update-only" in p.stderr and "nothing to time" in p.stderr

@@ -169,6 +169,9 @@ def main():
     ap.add_argument("--small", action="store_true",
                     help="tiny networks and chunks (width 32, C = 4, n = 2; CPU check)")
     ap.add_argument("--no-iteration", action="store_true", help="update-only numbers")
+    ap.add_argument("--no-update-only", action="store_true",
+                    help="skip the update-only rows: the full iteration alone (its set-up and compile "
+                         "need ~150 s of a device call on their own)")
     ap.add_argument("--no-collect-only", action="store_true",
                     help="skip the collect-only iteration (one compile less)")
     ap.add_argument("--goal-epochs", type=int, default=0,
@@ -185,7 +188,9 @@ def main():
     # C = 4: the unrolled 16-step GRUs were most of the CPU tests' compile time
     small = (dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16, chunk_len=4, nstep=2))
              if args.small else {})
-    variants = [parse_variant(v) for v in args.variants]
+    variants = [] if args.no_update_only else [parse_variant(v) for v in args.variants]
+    if args.no_update_only and args.no_iteration:
+        ap.error("--no-update-only with --no-iteration leaves nothing to time")
     from ac3_jax import streams
 
     streams.ensure_xla_flag_if_asked(args.variants)  # before the first jax.devices() starts the backend
@@ -248,10 +253,13 @@ def main():
     t0 = time.perf_counter()
     ts, const, info = tr.init(jax.random.PRNGKey(0))
     init_s = time.perf_counter() - t0
+    # progress lines: a call cut by its timeout still says how far the set-up got
+    print(f"iteration: init (goal pre-training included) {init_s:.1f} s", flush=True)
     t0 = time.perf_counter()
     ts, m = tr.iteration(ts, const)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
+    print(f"iteration: first call (compile) {compile_s:.1f} s", flush=True)
     t0 = time.perf_counter()
     for _ in range(args.iterations):
         ts, m = tr.iteration(ts, const)
