@@ -502,9 +502,39 @@ def _gru_bwd_onestack(dtype, param_rows, res, g_out):
 
 gru_recurrence_onestack.defvjp(_gru_fwd, _gru_bwd_onestack)
 
-GRU_IMPLS = ("autodiff", "custom", "staged", "onestack", "pallas")
+
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def gru_recurrence_lowres(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype,
+                          param_rows: int = 0) -> jax.Array:
+    """``gru_recurrence`` whose forward saves its residuals (h, r, z, n, W_hn·h + b_hn of every
+    step) in the compute ``dtype`` instead of float32 (``network.gru_impl = "lowres"``; issue 3,
+    2026-12-25). Why: on the H100 the critic's backward spends 122 µs of its 2607-µs update in
+    one fusion that recomputes all 16 steps' gate cotangents from those residuals, five
+    f32[2, 512, 512] arrays a step in the joint pass, ≈ 210 MB at ≈ 1.7 TB/s
+    (results/h100_rows_2026-12-25): it is bound by their bytes, which bf16 halves, in the
+    forward's writes too. The backward's arithmetic stays float32 on the rounded values, so its
+    gradients differ from custom's by about one bf16 rounding of each residual (the usual
+    mixed-precision trade: autodiff of a bf16 network saves bf16 activations). With
+    ``dtype = float32`` it is custom exactly."""
+    return _gru_forward(xi, w_h, b_hn, dtype, keep=False)[0]
+
+
+def _gru_fwd_lowres(xi, w_h, b_hn, dtype, param_rows=0):
+    out, saved = _gru_forward(xi, w_h, b_hn, dtype, keep=True)
+    return out, ([tuple(v.astype(dtype) for v in step) for step in saved], w_h)
+
+
+def _gru_bwd_lowres(dtype, param_rows, res, g_out):
+    saved, w_h = res
+    saved = [tuple(v.astype(jnp.float32) for v in step) for step in saved]
+    return _gru_bwd(dtype, param_rows, (saved, w_h), g_out)
+
+
+gru_recurrence_lowres.defvjp(_gru_fwd_lowres, _gru_bwd_lowres)
+
+GRU_IMPLS = ("autodiff", "custom", "staged", "onestack", "lowres", "pallas")
 # The implementations with a hand-written backward that honours ``param_rows``.
-ROWS_GRU_IMPLS = ("custom", "staged", "onestack")
+ROWS_GRU_IMPLS = ("custom", "staged", "onestack", "lowres")
 
 
 class ChunkGRU(nn.Module):
@@ -538,6 +568,8 @@ class ChunkGRU(nn.Module):
             out = gru_recurrence_staged(xi, w_h, b_hn, self.dtype, self.param_rows)
         elif self.impl == "onestack":
             out = gru_recurrence_onestack(xi, w_h, b_hn, self.dtype, self.param_rows)
+        elif self.impl == "lowres":
+            out = gru_recurrence_lowres(xi, w_h, b_hn, self.dtype, self.param_rows)
         elif self.impl == "pallas":  # one Pallas kernel per step (ac3_jax/gru_pallas.py)
             from ac3_jax.gru_pallas import gru_recurrence_pallas
 

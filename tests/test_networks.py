@@ -348,3 +348,36 @@ def test_fast_layer_norm_matches_flax_in_the_trunks(impl):
     np.testing.assert_allclose(y, y_ref, rtol=2 ** -7, atol=2 ** -7)
     with pytest.raises(ValueError, match="network.ln_impl"):
         N.layer_norm(jnp.float32, "x", "apex")
+
+
+@pytest.mark.parametrize("dt", [jnp.float32, jnp.bfloat16])
+def test_lowres_gru_saves_residuals_in_the_compute_dtype(dt):
+    """network.gru_impl="lowres" is custom with the forward's residuals (h, r, z, n, a of each
+    step) saved in the compute dtype: bf16 residuals with a bf16 network, float32 ones (and then
+    custom's gradients bit for bit) with a float32 network; with bf16 the gradients stay within
+    a bf16 rounding of custom's and are not custom's (the rounding is really there), with all
+    rows and with the parameters' gradients limited to the first rows."""
+    b, c, hd = 5, 4, 16
+    k = jax.random.split(jax.random.PRNGKey(12), 4)
+    xi = jax.random.normal(k[0], (b, c, 3 * hd))
+    w = 0.3 * jax.random.normal(k[1], (hd, 3 * hd))
+    bn = 0.1 * jax.random.normal(k[2], (hd,))
+    w_out = jax.random.normal(k[3], (b, c, hd))
+    out, (saved, _) = networks._gru_fwd_lowres(xi, w, bn, dt)
+    assert len(saved) == c and all(len(step) == 5 for step in saved)
+    assert {v.dtype for step in saved for v in step} == {jnp.dtype(dt)}
+    np.testing.assert_array_equal(out, networks.gru_recurrence(xi, w, bn, dt))  # same forward
+    for param_rows in (0, 3):
+        def loss(f):
+            return lambda x, ww, bb: (f(x, ww, bb, dt, param_rows).astype(jnp.float32) * w_out).sum()
+
+        g_c = jax.jit(jax.grad(loss(networks.gru_recurrence), (0, 1, 2)))(xi, w, bn)
+        g_l = jax.jit(jax.grad(loss(networks.gru_recurrence_lowres), (0, 1, 2)))(xi, w, bn)
+        for a, o in zip(g_c, g_l):
+            assert a.dtype == o.dtype == jnp.float32 and a.shape == o.shape
+            if dt == jnp.float32:
+                np.testing.assert_array_equal(o, a)
+            else:
+                np.testing.assert_allclose(o, a, atol=3e-2 * float(jnp.abs(a).max() + 1))
+        if dt == jnp.bfloat16:
+            assert max(float(jnp.abs(a - o).max()) for a, o in zip(g_c, g_l)) > 0

@@ -5,24 +5,19 @@
 # summed kernel time, the time some stream is busy, the idle time between kernels, time by
 # op_name scope and by kernel kind, the host's launch calls). Until 2026-12-24 every statement
 # of where the 3.3 ms go was a launch count from the HLO and a subtraction (NOTES, "Trainer").
-# Rows: the default at batch 256 and 1024, and at 256 the layout before 2026-12-24 (session 40:
-# agent.joint_pass = copies, the stop-gradient parameter copy in the joint critic pass, and
-# agent.next_action_pass = joint, the actor's backward over [s; s'] rows; +15 % together on an
-# H200, results/rows_2026-12-24). (network.gru_impl = staged was timed there: slower, and the
-# critic's backward stack fusion as slow, so it does not recompute.) Third row at 256:
-# network.gru_impl = onestack (built 2026-12-24, session 41, never timed: the GRU backward stacks
-# d_xi directly, 109 MB written at the joint pass's 1024 rows against 236; the profile shows
-# whether the critic's backward stack and concatenate fusions, 122 + 81.5 us on the H200, shrink).
-# One process for the 256 rows, one for
-# 1024, then the LayerNorm-backward bench; the traces stay in /tmp (only the JSON comes back).
+# Rows (since 2026-12-25, session 47, after the H100 timed the defaults and onestack:
+# results/h100_rows_2026-12-25): the default and network.gru_impl = lowres (the GRU's forward
+# residuals saved in bf16; built that session, untimed) at batch 256, profiled, their
+# optimised HLO kept; then both at 1024, where the backward fusion that re-reads the
+# residuals took 478 µs of 7346. The full paper iteration is its own call (NOTES, "Device
+# time", session 47: its set-up and compile outlast what this call leaves).
 # Usage (on the device, after the PREFIX line, inside .snap/): experiments/device/profile_update.sh
 set -u
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1
-t=${AC3_T1:-330}
+t=${AC3_T1:-240}
 timeout "$t" python3 experiments/bench/train_throughput.py --no-iteration --updates 200 --repeats 3 \
-  --batch-sizes 256 --variants bfloat16:fused bfloat16:fused:network.gru_impl=onestack \
-  bfloat16:fused:agent.joint_pass=copies,agent.next_action_pass=joint \
+  --batch-sizes 256 --variants bfloat16:fused bfloat16:fused:network.gru_impl=lowres \
   --dump-hlo /tmp/hlo256 \
   --profile /tmp/prof256 --out "$OUT/profile_256.json" > "$OUT/profile_256.log" 2>&1
 echo "profile 256 rc=$? at $SECONDS s"; tail -c 1500 "$OUT/profile_256.log"
@@ -30,14 +25,14 @@ echo "profile 256 rc=$? at $SECONDS s"; tail -c 1500 "$OUT/profile_256.log"
 # slow backward stack fusion (≈ 120 µs, whether its inputs are materialised or not) computes,
 # and which 16 kernels the unnamed command buffer runs, read off the device.
 tar czf "$OUT/hlo256.tgz" -C /tmp/hlo256 . 2>/dev/null; ls -la "$OUT/hlo256.tgz" 2>/dev/null
-timeout "${AC3_T2:-120}" python3 experiments/bench/train_throughput.py --no-iteration --updates 100 \
-  --repeats 2 --batch-sizes 1024 --variants bfloat16:fused \
+timeout "${AC3_T2:-170}" python3 experiments/bench/train_throughput.py --no-iteration --updates 100 \
+  --repeats 2 --batch-sizes 1024 --variants bfloat16:fused bfloat16:fused:network.gru_impl=lowres \
   --profile /tmp/prof1024 --out "$OUT/profile_1024.json" > "$OUT/profile_1024.log" 2>&1
 echo "profile 1024 rc=$? at $SECONDS s"
 # The critic's LayerNorm backward alone, four formulations (experiments/bench/ln_backward.py):
 # its two reduction fusions were the update's slowest kernels (226 + 202 us, H200, 2026-12-24).
 # Off by default since it ran on the H100 (results/ln_gemm_2026-12-24): AC3_T3=90 turns it on.
-# With it off the call stays ≈ 7 min (calls taken back mid-run return nothing: keep them short).
+# With it off the call stays ≈ 6–7 min (calls taken back mid-run return nothing: keep them short).
 [ "${AC3_T3:-0}" -gt 0 ] && timeout "${AC3_T3}" python3 experiments/bench/ln_backward.py --profile /tmp/prof_ln \
   --out "$OUT/ln_backward.json" > "$OUT/ln_backward.log" 2>&1
 echo "ln_backward rc=$? at $SECONDS s"
