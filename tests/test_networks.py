@@ -186,6 +186,14 @@ def test_staged_gru_gives_custom_grus_values(dt):
     assert hlo["staged"].count("optimization_barrier") == x.shape[2]  # one per backward step
 
 
+def _gru_case(seed: int, b: int = 5, c: int = 4, hd: int = 16):
+    """A GRU recurrence's inputs (xi [b, c, 3hd], recurrent weight, b_hn) and an output weight for
+    a scalar loss, drawn from ``seed``."""
+    k = jax.random.split(jax.random.PRNGKey(seed), 4)
+    return (jax.random.normal(k[0], (b, c, 3 * hd)), 0.3 * jax.random.normal(k[1], (hd, 3 * hd)),
+            0.1 * jax.random.normal(k[2], (hd,)), jax.random.normal(k[3], (b, c, hd)))
+
+
 @pytest.mark.parametrize("param_rows", [0, 3])
 @pytest.mark.parametrize("dt", [jnp.float32, jnp.bfloat16])
 def test_onestack_gru_gives_custom_grus_values(dt, param_rows):
@@ -193,12 +201,7 @@ def test_onestack_gru_gives_custom_grus_values(dt, param_rows):
     instead of custom's d_hh, d_n and the d_xi built from them: the same gradients of xi, the
     recurrent weight and b_hn, with all rows and with the parameters' gradients limited to the
     first rows (agent.joint_pass = rows), and at param_rows = 0 those of JAX's autodiff."""
-    b, c, hd = 5, 4, 16
-    k = jax.random.split(jax.random.PRNGKey(11), 4)
-    xi = jax.random.normal(k[0], (b, c, 3 * hd))
-    w = 0.3 * jax.random.normal(k[1], (hd, 3 * hd))
-    bn = 0.1 * jax.random.normal(k[2], (hd,))
-    w_out = jax.random.normal(k[3], (b, c, hd))
+    xi, w, bn, w_out = _gru_case(11)
     f = {"custom": networks.gru_recurrence, "onestack": networks.gru_recurrence_onestack}
 
     def loss(impl):
@@ -357,12 +360,8 @@ def test_lowres_gru_saves_residuals_in_the_compute_dtype(dt):
     custom's gradients bit for bit) with a float32 network; with bf16 the gradients stay within
     a bf16 rounding of custom's and are not custom's (the rounding is really there), with all
     rows and with the parameters' gradients limited to the first rows."""
-    b, c, hd = 5, 4, 16
-    k = jax.random.split(jax.random.PRNGKey(12), 4)
-    xi = jax.random.normal(k[0], (b, c, 3 * hd))
-    w = 0.3 * jax.random.normal(k[1], (hd, 3 * hd))
-    bn = 0.1 * jax.random.normal(k[2], (hd,))
-    w_out = jax.random.normal(k[3], (b, c, hd))
+    xi, w, bn, w_out = _gru_case(12)
+    c = xi.shape[1]
     out, (saved, _) = networks._gru_fwd_lowres(xi, w, bn, dt)
     assert len(saved) == c and all(len(step) == 5 for step in saved)
     assert {v.dtype for step in saved for v in step} == {jnp.dtype(dt)}
