@@ -41,10 +41,10 @@ def _batch(key) -> Batch:
     )
 
 
-def _agent(dtype="float32", lambda_q=0.5, encoder_sharing="separate", **agent_kw):
+def _agent(dtype="float32", lambda_q=0.5, encoder_sharing="separate", gru_impl="custom", **agent_kw):
     cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=lambda_q, **agent_kw)
     net = NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, dtype=dtype,
-                        encoder_sharing=encoder_sharing)
+                        encoder_sharing=encoder_sharing, gru_impl=gru_impl)
     return Agent(A, "state", ("privileged", "proprio"), cfg, net)
 
 
@@ -364,10 +364,12 @@ def test_traced_lambda_q_equals_the_static_one(fused):
                                                      jax.tree.leaves(outs[2.0].actor)))
 
 
-@pytest.mark.parametrize("obs_kind", ["state"])
-def test_bfloat16_compute_close_to_float32(obs_kind):
+@pytest.mark.parametrize("gru_impl", ["custom", "lowres"])
+def test_bfloat16_compute_close_to_float32(gru_impl):
+    """The bf16 update (with the default GRU backward, and with "lowres", whose GRU residuals are
+    then bf16 too) stays close to the float32 one: actions, Q and the gradients' direction."""
     batch = _batch(jax.random.PRNGKey(4))
-    a32, a16 = _agent("float32"), _agent("bfloat16")
+    a32, a16 = _agent("float32"), _agent("bfloat16", gru_impl=gru_impl)
     p = a32.init(jax.random.PRNGKey(1), batch.obs)
     # parameters stay float32 in bf16 mode and have the same structure
     p16 = a16.init(jax.random.PRNGKey(1), batch.obs)
