@@ -63,8 +63,8 @@ class NetworkConfig:
     from (``networks.gru_recurrence_onestack``; same values, ≈ half the bytes): 392.5 against
     389.4 on the H100 (experiments/results/h100_rows_2026-12-25), inside the noise, so not the
     default. "lowres": "custom" with the forward's residuals saved in the compute dtype (bf16
-    in the paper preset) instead of float32 (``networks.gru_recurrence_lowres``): half the bytes
-    of the backward's 122-µs gate fusion, gradients within a bf16 rounding of custom's; with
+    in the paper preset) instead of float32 (``networks.gru_recurrence_lowres``): meant to halve
+    the reads of the backward's 122-µs gate fusion, gradients within a bf16 rounding of custom's; with
     float32 compute it is custom; not timed yet."""
     view_towers: Literal["vmap", "loop"] = "vmap"
     """Pixel encoder: the per-camera conv towers vmapped over the camera axis ("vmap": each conv

@@ -532,9 +532,12 @@ def _gru_bwd_lowres(dtype, param_rows, res, g_out):
 
 gru_recurrence_lowres.defvjp(_gru_fwd_lowres, _gru_bwd_lowres)
 
-GRU_IMPLS = ("autodiff", "custom", "staged", "onestack", "lowres", "pallas")
-# The implementations with a hand-written backward that honours ``param_rows``.
-ROWS_GRU_IMPLS = ("custom", "staged", "onestack", "lowres")
+# The recurrences with a hand-written backward that honours ``param_rows``, by
+# ``network.gru_impl``; all take (xi, w_h, b_hn, dtype, param_rows).
+ROWS_GRU = {"custom": gru_recurrence, "staged": gru_recurrence_staged,
+            "onestack": gru_recurrence_onestack, "lowres": gru_recurrence_lowres}
+ROWS_GRU_IMPLS = tuple(ROWS_GRU)
+GRU_IMPLS = ("autodiff", *ROWS_GRU_IMPLS, "pallas")
 
 
 class ChunkGRU(nn.Module):
@@ -562,14 +565,8 @@ class ChunkGRU(nn.Module):
         xi = dense(3 * h_dim, "input", self.dtype, param_rows=self.param_rows)(x).astype(jnp.float32)
         w_h = self.param("hidden_kernel", nn.initializers.orthogonal(), (h_dim, 3 * h_dim))
         b_hn = self.param("hidden_bias_n", nn.initializers.zeros, (h_dim,))
-        if self.impl == "custom":
-            out = gru_recurrence(xi, w_h, b_hn, self.dtype, self.param_rows)
-        elif self.impl == "staged":
-            out = gru_recurrence_staged(xi, w_h, b_hn, self.dtype, self.param_rows)
-        elif self.impl == "onestack":
-            out = gru_recurrence_onestack(xi, w_h, b_hn, self.dtype, self.param_rows)
-        elif self.impl == "lowres":
-            out = gru_recurrence_lowres(xi, w_h, b_hn, self.dtype, self.param_rows)
+        if self.impl in ROWS_GRU:
+            out = ROWS_GRU[self.impl](xi, w_h, b_hn, self.dtype, self.param_rows)
         elif self.impl == "pallas":  # one Pallas kernel per step (ac3_jax/gru_pallas.py)
             from ac3_jax.gru_pallas import gru_recurrence_pallas
 

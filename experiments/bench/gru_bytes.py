@@ -31,8 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from ac3_jax import networks  # noqa: E402
 
-IMPLS = {"custom": networks.gru_recurrence, "staged": networks.gru_recurrence_staged,
-         "onestack": networks.gru_recurrence_onestack, "lowres": networks.gru_recurrence_lowres}
+IMPLS = networks.ROWS_GRU  # the hand-written backwards, by network.gru_impl
 
 
 def _cost(compiled) -> dict:

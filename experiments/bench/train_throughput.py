@@ -25,6 +25,7 @@ import jax
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from ac3_jax import networks  # noqa: E402
 from ac3_jax.config import AgentConfig, NetworkConfig, RewardConfig, load_preset  # noqa: E402
 from ac3_jax.multiseed import stack, unstack  # noqa: E402
 from ac3_jax.train import DemoArrays, Trainer  # noqa: E402
@@ -108,7 +109,7 @@ VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_j
                    # TrainConfig.presample_block; must divide --updates (the timed scan's length)
                    "train.presample_block": ("0", "8", "25", "50", "100", "200"),
                    "train.augment_impl": ("pad", "gather"),  # RandomShift's implementation
-                   "network.gru_impl": ("autodiff", "custom", "staged", "onestack", "lowres", "pallas"),
+                   "network.gru_impl": networks.GRU_IMPLS,
                    "network.ln_impl": ("flax", "custom", "gemm"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic", "joint"),
                    # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)

@@ -8,8 +8,8 @@
 # Rows (since 2026-12-25, session 47, after the H100 timed the defaults and onestack:
 # results/h100_rows_2026-12-25): the default and network.gru_impl = lowres (the GRU's forward
 # residuals saved in bf16; built that session, untimed) at batch 256, profiled, their
-# optimised HLO kept; then both at 1024, where the backward fusion that re-reads the
-# residuals took 478 µs of 7346. The full paper iteration is its own call (NOTES, "Device
+# optimised HLO kept; then both at 1024, where the largest concatenate fusion (by its name
+# and size the one that re-reads the residuals; no HLO kept at 1024) took 478 µs of 7346. The full paper iteration is its own call (NOTES, "Device
 # time", session 47: its set-up and compile outlast what this call leaves).
 # Usage (on the device, after the PREFIX line, inside .snap/): experiments/device/profile_update.sh
 set -u
