@@ -519,14 +519,34 @@ def gru_recurrence_lowres(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype:
     return _gru_forward(xi, w_h, b_hn, dtype, keep=False)[0]
 
 
+def _lowres_store(v: jax.Array, dtype: Dtype) -> jax.Array:
+    """A residual as lowres stores it: rounded to ``dtype`` and, for a 16-bit float, held as
+    uint16 bits. Why the bits: XLA's GPU pipeline allows excess precision by default and folds
+    convert(convert(x)) from f32 to bf16 and back into x, so with plain bf16 residuals the H100
+    ran the very program "custom" runs (same 455 kernels, the 122-µs fusion still reading
+    f32[2, 512, 512] residuals; results/h100_lowres_2026-12-25). No pass folds a rounding
+    through a bitcast, and the barrier keeps the bits as the forward's stored output."""
+    v = v.astype(dtype)
+    if jnp.dtype(dtype).itemsize == 2 and jnp.issubdtype(dtype, jnp.floating):
+        v = jax.lax.optimization_barrier(jax.lax.bitcast_convert_type(v, jnp.uint16))
+    return v
+
+
+def _lowres_load(v: jax.Array, dtype: Dtype) -> jax.Array:
+    """The float32 value of a residual stored by ``_lowres_store``."""
+    if v.dtype == jnp.uint16:
+        v = jax.lax.bitcast_convert_type(v, dtype)
+    return v.astype(jnp.float32)
+
+
 def _gru_fwd_lowres(xi, w_h, b_hn, dtype, param_rows=0):
     out, saved = _gru_forward(xi, w_h, b_hn, dtype, keep=True)
-    return out, ([tuple(v.astype(dtype) for v in step) for step in saved], w_h)
+    return out, ([tuple(_lowres_store(v, dtype) for v in step) for step in saved], w_h)
 
 
 def _gru_bwd_lowres(dtype, param_rows, res, g_out):
     saved, w_h = res
-    saved = [tuple(v.astype(jnp.float32) for v in step) for step in saved]
+    saved = [tuple(_lowres_load(v, dtype) for v in step) for step in saved]
     return _gru_bwd(dtype, param_rows, (saved, w_h), g_out)
 
 

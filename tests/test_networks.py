@@ -364,7 +364,16 @@ def test_lowres_gru_saves_residuals_in_the_compute_dtype(dt):
     c = xi.shape[1]
     out, (saved, _) = networks._gru_fwd_lowres(xi, w, bn, dt)
     assert len(saved) == c and all(len(step) == 5 for step in saved)
-    assert {v.dtype for step in saved for v in step} == {jnp.dtype(dt)}
+    # Stored as 16-bit words with bf16 (uint16 bits, so that XLA cannot fold the rounding
+    # away), and they load back as exactly the bf16-rounded forward values.
+    store = jnp.uint16 if dt == jnp.bfloat16 else jnp.float32
+    assert {v.dtype for step in saved for v in step} == {jnp.dtype(store)}
+    _, saved_f32 = networks._gru_forward(xi, w, bn, dt, keep=True)
+    for step, ref in zip(saved, saved_f32):
+        for v, r in zip(step, ref):
+            loaded = networks._lowres_load(v, dt)
+            assert loaded.dtype == jnp.float32
+            np.testing.assert_array_equal(loaded, r.astype(dt).astype(jnp.float32))
     np.testing.assert_array_equal(out, networks.gru_recurrence(xi, w, bn, dt))  # same forward
     for param_rows in (0, 3):
         def loss(f):
