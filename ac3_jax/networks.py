@@ -552,57 +552,10 @@ def _gru_bwd_lowres(dtype, param_rows, res, g_out):
 
 gru_recurrence_lowres.defvjp(_gru_fwd_lowres, _gru_bwd_lowres)
 
-@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def gru_recurrence_timemajor(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype,
-                             param_rows: int = 0) -> jax.Array:
-    """``gru_recurrence`` whose backward stacks the step cotangents time-major
-    (``network.gru_impl = "timemajor"``; issue 3, 2026-12-25). custom stacks them on axis 1
-    ([B, C, 3H]), so each step's [B, 3H] block lands at a stride of C·3H. After bf16 stacks
-    (lean), barriers (staged), half the stack bytes (onestack) and half the residual bytes
-    (lowres) left the critic backward's 122-µs stack fusion where it was
-    (results/h200_lowres_bits_2026-12-25), the interleaved write is the candidate left. Here
-    d_hh, d_n and h_prev are stacked [C, B, ·], so each step writes one contiguous block. The
-    recurrent weight's gradient sums over all (step, row) pairs, so it is the same matmul on
-    [C·B] rows. Only d_xi goes back to xi's [B, C, 3H], as one transpose that XLA may fold into
-    its consumers' layouts. Same values."""
-    return _gru_forward(xi, w_h, b_hn, dtype, keep=False)[0]
-
-
-def _gru_bwd_timemajor(dtype, param_rows, res, g_out):
-    saved, w_h = res
-    w_t = w_h.astype(dtype).T  # [3H, H]
-    rows = _rows(param_rows)
-    g = jnp.zeros_like(g_out[:, 0], dtype=jnp.float32)
-    d_ns, d_hh = [], []
-    for t in reversed(range(len(saved))):
-        h_prev, r, z, n, a = saved[t]
-        g = g + g_out[:, t].astype(jnp.float32)
-        d_n = g * (1.0 - z) * (1.0 - n * n)
-        d_z = g * (h_prev - n) * z * (1.0 - z)
-        d_r = d_n * a * r * (1.0 - r)
-        d_a = d_n * r
-        hh_t = jnp.concatenate([d_r, d_z, d_a], -1)
-        d_ns.append(d_n)
-        d_hh.append(hh_t)
-        g = g * z + jnp.dot(hh_t.astype(dtype), w_t, preferred_element_type=jnp.float32)
-    d_hh = jnp.stack(d_hh[::-1], axis=0)  # [C, B, 3H]
-    d_n = jnp.stack(d_ns[::-1], axis=0)  # [C, B, H]
-    h_prev = jnp.stack([s[0][rows] for s in saved], axis=0)  # [C, P, H]
-    c, p, hd = h_prev.shape
-    d_xi = jnp.swapaxes(jnp.concatenate([d_hh[..., :2 * hd], d_n], -1), 0, 1)  # [B, C, 3H]
-    d_hp = d_hh[:, rows]
-    d_w = jnp.dot(h_prev.reshape(c * p, hd).astype(dtype).T, d_hp.reshape(c * p, -1).astype(dtype),
-                  preferred_element_type=jnp.float32)
-    return d_xi, d_w, d_hp[..., 2 * hd:].sum((0, 1))
-
-
-gru_recurrence_timemajor.defvjp(_gru_fwd, _gru_bwd_timemajor)
-
 # The recurrences with a hand-written backward that honours ``param_rows``, by
 # ``network.gru_impl``; all take (xi, w_h, b_hn, dtype, param_rows).
 ROWS_GRU = {"custom": gru_recurrence, "staged": gru_recurrence_staged,
-            "onestack": gru_recurrence_onestack, "lowres": gru_recurrence_lowres,
-            "timemajor": gru_recurrence_timemajor}
+            "onestack": gru_recurrence_onestack, "lowres": gru_recurrence_lowres}
 ROWS_GRU_IMPLS = tuple(ROWS_GRU)
 GRU_IMPLS = ("autodiff", *ROWS_GRU_IMPLS, "pallas")
 

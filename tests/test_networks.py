@@ -196,15 +196,13 @@ def _gru_case(seed: int, b: int = 5, c: int = 4, hd: int = 16):
 
 @pytest.mark.parametrize("param_rows", [0, 3])
 @pytest.mark.parametrize("dt", [jnp.float32, jnp.bfloat16])
-@pytest.mark.parametrize("impl", ["onestack", "timemajor"])
-def test_restacked_grus_give_custom_grus_values(dt, param_rows, impl):
+def test_onestack_gru_gives_custom_grus_values(dt, param_rows):
     """network.gru_impl="onestack" stacks d_xi (and d_a on the parameter rows) in its backward
-    instead of custom's d_hh, d_n and the d_xi built from them; "timemajor" stacks them [C, B, ·]
-    instead of [B, C, ·]: the same gradients of xi, the recurrent weight and b_hn, with all rows
-    and with the parameters' gradients limited to the first rows (agent.joint_pass = rows), and
-    at param_rows = 0 those of JAX's autodiff."""
+    instead of custom's d_hh, d_n and the d_xi built from them: the same gradients of xi, the
+    recurrent weight and b_hn, with all rows and with the parameters' gradients limited to the
+    first rows (agent.joint_pass = rows), and at param_rows = 0 those of JAX's autodiff."""
     xi, w, bn, w_out = _gru_case(11)
-    f = {"custom": networks.gru_recurrence, "other": networks.ROWS_GRU[impl]}
+    f = {"custom": networks.gru_recurrence, "onestack": networks.gru_recurrence_onestack}
 
     def loss(impl):
         return lambda x, ww, bb: (f[impl](x, ww, bb, dt, param_rows).astype(jnp.float32) * w_out).sum()
@@ -213,7 +211,7 @@ def test_restacked_grus_give_custom_grus_values(dt, param_rows, impl):
     if param_rows == 0:
         ga = jax.grad(lambda x, ww, bb: (networks._gru_forward(x, ww, bb, dt, False)[0] * w_out).sum(),
                       (0, 1, 2))(xi, w, bn)
-    for i, (a, o) in enumerate(zip(g["custom"], g["other"])):
+    for i, (a, o) in enumerate(zip(g["custom"], g["onestack"])):
         assert a.dtype == o.dtype == jnp.float32 and a.shape == o.shape
         tol = 1e-5 if dt == jnp.float32 else 2e-2
         scale = float(jnp.abs(a).max() + 1)
@@ -223,7 +221,7 @@ def test_restacked_grus_give_custom_grus_values(dt, param_rows, impl):
     if param_rows:  # the parameters' gradients really are limited: not those of all rows
         full = jax.grad((lambda x, ww, bb: (networks.gru_recurrence(
             x, ww, bb, dt).astype(jnp.float32) * w_out).sum()), (1,))(xi, w, bn)[0]
-        assert float(jnp.abs(full - g["other"][1]).max()) > 1e-3
+        assert float(jnp.abs(full - g["onestack"][1]).max()) > 1e-3
 
 
 def test_pixel_view_towers_loop_equals_vmap():
