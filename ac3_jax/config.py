@@ -65,7 +65,8 @@ class NetworkConfig:
     default. "lowres": "custom" with the forward's residuals saved in the compute dtype (bf16
     in the paper preset) instead of float32 (``networks.gru_recurrence_lowres``): meant to halve
     the reads of the backward's 122-µs gate fusion, gradients within a bf16 rounding of custom's; with
-    float32 compute it is custom; not timed yet."""
+    float32 compute it is custom. 413.9 against 418.1 on an H200, the fusion unmoved
+    (experiments/results/h200_lowres_bits_2026-12-25): not the default."""
     view_towers: Literal["vmap", "loop"] = "vmap"
     """Pixel encoder: the per-camera conv towers vmapped over the camera axis ("vmap": each conv
     becomes one grouped conv) or one ordinary conv per camera on its slice of the same stacked

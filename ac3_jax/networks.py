@@ -510,9 +510,11 @@ def gru_recurrence_lowres(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype:
     step) in the compute ``dtype`` instead of float32 (``network.gru_impl = "lowres"``; issue 3,
     2026-12-25). Why: on the H100 the critic's backward spends 122 µs of its 2607-µs update in
     one fusion that recomputes all 16 steps' gate cotangents from those residuals, five
-    f32[2, 512, 512] arrays a step in the joint pass, ≈ 210 MB at ≈ 1.7 TB/s
-    (results/h100_rows_2026-12-25): it is bound by their bytes, which bf16 halves, in the
-    forward's writes too. The backward's arithmetic stays float32 on the rounded values, so its
+    f32[2, 512, 512] arrays a step in the joint pass (results/h100_rows_2026-12-25); the
+    hypothesis was that their bytes bound it. Measured: no. With the residuals really 16-bit
+    the fusion stayed at 121.6 µs and the update ran 413.9 against custom's 418.1 on an H200
+    (the forward's extra converts ate the backward's 34-µs gain;
+    results/h200_lowres_bits_2026-12-25). The backward's arithmetic stays float32 on the rounded values, so its
     gradients differ from custom's by about one bf16 rounding of each residual (the usual
     mixed-precision trade: autodiff of a bf16 network saves bf16 activations). With
     ``dtype = float32`` it is custom exactly."""

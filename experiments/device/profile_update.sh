@@ -5,11 +5,11 @@
 # summed kernel time, the time some stream is busy, the idle time between kernels, time by
 # op_name scope and by kernel kind, the host's launch calls). Until 2026-12-24 every statement
 # of where the 3.3 ms go was a launch count from the HLO and a subtraction (NOTES, "Trainer").
-# Rows (since 2026-12-25, session 47, after the H100 timed the defaults and onestack:
-# results/h100_rows_2026-12-25): the default and network.gru_impl = lowres (the GRU's forward
-# residuals saved in bf16; built that session, untimed) at batch 256, profiled, their
-# optimised HLO kept; then both at 1024, where the largest concatenate fusion (by its name
-# and size the one that re-reads the residuals; no HLO kept at 1024) took 478 µs of 7346. The full paper iteration is its own call (NOTES, "Device
+# Rows (since 2026-12-25, session 47): the default and network.gru_impl = lowres (the GRU's
+# forward residuals stored as bf16) at batch 256, profiled, their optimised HLO kept; then
+# both at 1024. Timed in session 48 (results/h100_lowres_2026-12-25: as first built, XLA had
+# folded the rounding away; h200_lowres_bits_2026-12-25: with uint16 storage −1 %): the rows
+# stay as a regression check of the default's profile; edit --variants for the next question. The full paper iteration is its own call (NOTES, "Device
 # time", session 47: its set-up and compile outlast what this call leaves).
 # Usage (on the device, after the PREFIX line, inside .snap/): experiments/device/profile_update.sh
 set -u
