@@ -47,7 +47,7 @@ class NetworkConfig:
     (experiments/results/ln_gemm_2026-12-24). On a GPU the float32 ones-matmul runs at JAX's
     default matmul precision, which may round its inputs to TF32 (10-bit mantissa): still
     finer than the bf16 of every other gradient in a bfloat16 update."""
-    gru_impl: Literal["autodiff", "custom", "staged", "onestack", "lowres", "pallas"] = "custom"
+    gru_impl: Literal["autodiff", "custom", "staged", "onestack", "lowres", "dus", "pallas"] = "custom"
     """How the GRU recurrence is differentiated: "custom" (default; ``networks.gru_recurrence``:
     a hand-written backward with the recurrent weight's gradient as one matmul after the loop)
     or "autodiff" (JAX's reverse mode of the unrolled loop). Same math; on an H200 the paper
@@ -66,7 +66,10 @@ class NetworkConfig:
     in the paper preset) instead of float32 (``networks.gru_recurrence_lowres``): meant to halve
     the reads of the backward's 122-µs gate fusion, gradients within a bf16 rounding of custom's; with
     float32 compute it is custom. 413.9 against 418.1 on an H200, the fusion unmoved
-    (experiments/results/h200_lowres_bits_2026-12-25): not the default."""
+    (experiments/results/h200_lowres_bits_2026-12-25): not the default. "dus": "custom" whose
+    backward writes each step's cotangents into [B, C, ·] buffers in place
+    (``dynamic_update_slice``) instead of one fusion assembling the whole stack after the loop
+    (``networks.gru_recurrence_dus``; same values); not timed yet."""
     view_towers: Literal["vmap", "loop"] = "vmap"
     """Pixel encoder: the per-camera conv towers vmapped over the camera axis ("vmap": each conv
     becomes one grouped conv) or one ordinary conv per camera on its slice of the same stacked
@@ -193,7 +196,7 @@ class AgentConfig:
     copy's parameter gradients. The same gradients (tested); "rows" ran 391.3 updates/s
     against 362.2 on an H200 (paper preset, batch 256, experiments/results/rows_2026-12-24).
     "rows" applies where the pass has two copies of the online twins and a row-limited form:
-    network.gru_impl 'custom', 'staged', 'onestack' or 'lowres', state observations or a shared
+    network.gru_impl 'custom', 'staged', 'onestack', 'lowres' or 'dus', state observations or a shared
     encoder, neither target_in_joint_pass nor split_critic_pass; elsewhere the pass is
     "copies". With "rows"
     the critic's encoder uses the 'custom' LayerNorm where network.ln_impl is 'flax'."""
@@ -401,9 +404,9 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          f"agent.next_action_pass={a.next_action_pass!r}; allowed: 'joint', 'separate'")
     need(cfg.network.ln_impl in ("flax", "custom", "gemm"),
          f"network.ln_impl={cfg.network.ln_impl!r}; allowed: 'flax', 'custom', 'gemm'")
-    need(cfg.network.gru_impl in ("autodiff", "custom", "staged", "onestack", "lowres", "pallas"),
+    need(cfg.network.gru_impl in ("autodiff", "custom", "staged", "onestack", "lowres", "dus", "pallas"),
          f"network.gru_impl={cfg.network.gru_impl!r}; allowed: 'autodiff', 'custom', 'staged', 'onestack', "
-         f"'lowres', 'pallas'")
+         f"'lowres', 'dus', 'pallas'")
     need(cfg.network.gru_impl != "pallas" or cfg.network.gru % 16 == 0,
          f"network.gru={cfg.network.gru} with network.gru_impl='pallas'; allowed: a multiple of 16")
     need(cfg.network.goal_latent in ("raw", "unit"),

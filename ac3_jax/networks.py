@@ -554,10 +554,61 @@ def _gru_bwd_lowres(dtype, param_rows, res, g_out):
 
 gru_recurrence_lowres.defvjp(_gru_fwd_lowres, _gru_bwd_lowres)
 
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def gru_recurrence_dus(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype,
+                       param_rows: int = 0) -> jax.Array:
+    """``gru_recurrence`` whose backward writes each step's cotangents into preallocated
+    [B, C, ·] buffers by ``dynamic_update_slice`` instead of stacking them after the loop
+    (``network.gru_impl = "dus"``; issue 3, 2026-12-25). Why: the critic backward's ≈ 120-µs
+    pass survived five layouts of the same values (NOTES, "Trainer", session 48). The H200's
+    optimised HLO puts it at 357 MB of reads and writes for custom and at 219 MB for lowres,
+    in the same 122 µs, so bytes do not bound it. What the layouts shared is one loop fusion
+    that assembles the whole 25M-element [2, 512, 16, 1536] array, with 4-D index arithmetic
+    and a choice among 16 × 3 operands for every element. XLA runs a chain of static-index
+    updates in place, so each step writes only its own [B, 3H] block, in a fusion that has
+    the block's values at hand. Laid out as onestack's: d_xi = [d_r, d_z, d_n] for all rows,
+    and d_a for the parameter rows only; the recurrent weight's gradient is h_prevᵀ·d_xi[:P, :, :2H]
+    and h_prevᵀ·d_a. Same values."""
+    return _gru_forward(xi, w_h, b_hn, dtype, keep=False)[0]
+
+
+def _gru_bwd_dus(dtype, param_rows, res, g_out):
+    saved, w_h = res
+    w_t = w_h.astype(dtype).T  # [3H, H]
+    rows = _rows(param_rows)
+    b, c, hd = g_out.shape
+    p = saved[0][0][rows].shape[0]
+    d_xi = jnp.zeros((b, c, 3 * hd), jnp.float32)
+    d_as = jnp.zeros((p, c, hd), jnp.float32)
+    h_ps = jnp.zeros((p, c, hd), saved[0][0].dtype)
+    g = jnp.zeros_like(g_out[:, 0], dtype=jnp.float32)
+    for t in reversed(range(len(saved))):
+        h_prev, r, z, n, a = saved[t]
+        g = g + g_out[:, t].astype(jnp.float32)
+        d_n = g * (1.0 - z) * (1.0 - n * n)
+        d_z = g * (h_prev - n) * z * (1.0 - z)
+        d_r = d_n * a * r * (1.0 - r)
+        d_a = d_n * r
+        d_xi = jax.lax.dynamic_update_slice(d_xi, jnp.concatenate([d_r, d_z, d_n], -1)[:, None], (0, t, 0))
+        d_as = jax.lax.dynamic_update_slice(d_as, d_a[rows][:, None], (0, t, 0))
+        h_ps = jax.lax.dynamic_update_slice(h_ps, h_prev[rows][:, None], (0, t, 0))
+        hh_t = jnp.concatenate([d_r, d_z, d_a], -1)
+        g = g * z + jnp.dot(hh_t.astype(dtype), w_t, preferred_element_type=jnp.float32)
+    hp = h_ps.reshape(p * c, hd).astype(dtype).T
+    d_rz = d_xi[:p, :, :2 * hd].reshape(p * c, 2 * hd).astype(dtype)
+    d_w = jnp.concatenate([
+        jnp.dot(hp, d_rz, preferred_element_type=jnp.float32),
+        jnp.dot(hp, d_as.reshape(p * c, hd).astype(dtype), preferred_element_type=jnp.float32)], -1)
+    return d_xi, d_w, d_as.sum((0, 1))
+
+
+gru_recurrence_dus.defvjp(_gru_fwd, _gru_bwd_dus)
+
 # The recurrences with a hand-written backward that honours ``param_rows``, by
 # ``network.gru_impl``; all take (xi, w_h, b_hn, dtype, param_rows).
 ROWS_GRU = {"custom": gru_recurrence, "staged": gru_recurrence_staged,
-            "onestack": gru_recurrence_onestack, "lowres": gru_recurrence_lowres}
+            "onestack": gru_recurrence_onestack, "lowres": gru_recurrence_lowres,
+            "dus": gru_recurrence_dus}
 ROWS_GRU_IMPLS = tuple(ROWS_GRU)
 GRU_IMPLS = ("autodiff", *ROWS_GRU_IMPLS, "pallas")
 

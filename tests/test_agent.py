@@ -482,10 +482,10 @@ def test_padded_window_gives_the_same_target_and_diagnostics():
 
 
 @pytest.mark.parametrize("option", ["gru_impl", "gru_impl_pallas", "gru_impl_staged", "gru_impl_onestack",
-                                    "flat_optimizer"])
+                                    "gru_impl_dus", "flat_optimizer"])
 def test_speed_options_give_the_same_update(option):
     """network.gru_impl="custom" (hand-written GRU backward) against "autodiff", "pallas" (one
-    Pallas kernel per GRU step; Pallas' interpreter here), "staged" and "onestack" against "custom" (with
+    Pallas kernel per GRU step; Pallas' interpreter here), "staged", "onestack" and "dus" against "custom" (with
     the default joint_pass = rows, so their param_rows path too), and
     agent.flat_optimizer (optax.flatten) change how the update is computed, not what: one update
     from the same state and batch gives the same parameters."""
@@ -494,7 +494,7 @@ def test_speed_options_give_the_same_update(option):
     if option.startswith("gru_impl"):
         cfg = AgentConfig(chunk_len=C, nstep=n, batch_size=N, lambda_q=0.5)
         impls = {"gru_impl_pallas": ("custom", "pallas"), "gru_impl_staged": ("custom", "staged"),
-                 "gru_impl_onestack": ("custom", "onestack")}.get(
+                 "gru_impl_onestack": ("custom", "onestack"), "gru_impl_dus": ("custom", "dus")}.get(
             option, ("autodiff", "custom"))
         base, other = (Agent(A, "state", ("privileged", "proprio"), cfg,
                              NetworkConfig(hidden=16, gru=16, feature_dim=16, goal_dim=8, gru_impl=impl))

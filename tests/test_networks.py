@@ -196,13 +196,15 @@ def _gru_case(seed: int, b: int = 5, c: int = 4, hd: int = 16):
 
 @pytest.mark.parametrize("param_rows", [0, 3])
 @pytest.mark.parametrize("dt", [jnp.float32, jnp.bfloat16])
-def test_onestack_gru_gives_custom_grus_values(dt, param_rows):
+@pytest.mark.parametrize("impl", ["onestack", "dus"])
+def test_restacked_grus_give_custom_grus_values(dt, param_rows, impl):
     """network.gru_impl="onestack" stacks d_xi (and d_a on the parameter rows) in its backward
-    instead of custom's d_hh, d_n and the d_xi built from them: the same gradients of xi, the
-    recurrent weight and b_hn, with all rows and with the parameters' gradients limited to the
-    first rows (agent.joint_pass = rows), and at param_rows = 0 those of JAX's autodiff."""
+    instead of custom's d_hh, d_n and the d_xi built from them; "dus" writes the same arrays
+    step by step into preallocated buffers: the same gradients of xi, the recurrent weight and
+    b_hn, with all rows and with the parameters' gradients limited to the first rows
+    (agent.joint_pass = rows), and at param_rows = 0 those of JAX's autodiff."""
     xi, w, bn, w_out = _gru_case(11)
-    f = {"custom": networks.gru_recurrence, "onestack": networks.gru_recurrence_onestack}
+    f = {"custom": networks.gru_recurrence, "other": networks.ROWS_GRU[impl]}
 
     def loss(impl):
         return lambda x, ww, bb: (f[impl](x, ww, bb, dt, param_rows).astype(jnp.float32) * w_out).sum()
@@ -211,7 +213,7 @@ def test_onestack_gru_gives_custom_grus_values(dt, param_rows):
     if param_rows == 0:
         ga = jax.grad(lambda x, ww, bb: (networks._gru_forward(x, ww, bb, dt, False)[0] * w_out).sum(),
                       (0, 1, 2))(xi, w, bn)
-    for i, (a, o) in enumerate(zip(g["custom"], g["onestack"])):
+    for i, (a, o) in enumerate(zip(g["custom"], g["other"])):
         assert a.dtype == o.dtype == jnp.float32 and a.shape == o.shape
         tol = 1e-5 if dt == jnp.float32 else 2e-2
         scale = float(jnp.abs(a).max() + 1)
@@ -221,7 +223,7 @@ def test_onestack_gru_gives_custom_grus_values(dt, param_rows):
     if param_rows:  # the parameters' gradients really are limited: not those of all rows
         full = jax.grad((lambda x, ww, bb: (networks.gru_recurrence(
             x, ww, bb, dt).astype(jnp.float32) * w_out).sum()), (1,))(xi, w, bn)[0]
-        assert float(jnp.abs(full - g["onestack"][1]).max()) > 1e-3
+        assert float(jnp.abs(full - g["other"][1]).max()) > 1e-3
 
 
 def test_pixel_view_towers_loop_equals_vmap():
