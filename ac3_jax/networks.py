@@ -554,6 +554,7 @@ def _gru_bwd_lowres(dtype, param_rows, res, g_out):
 
 gru_recurrence_lowres.defvjp(_gru_fwd_lowres, _gru_bwd_lowres)
 
+
 @partial(jax.custom_vjp, nondiff_argnums=(3, 4))
 def gru_recurrence_dus(xi: jax.Array, w_h: jax.Array, b_hn: jax.Array, dtype: Dtype,
                        param_rows: int = 0) -> jax.Array:
