@@ -397,6 +397,17 @@ def _gru_fwd(xi, w_h, b_hn, dtype, param_rows=0):
     return out, (saved, w_h)
 
 
+def _gate_cotangents(g, h_prev, r, z, n, a):
+    """One backward step of the GRU's gates: from the cotangent g of the step's output h and
+    the forward's residuals (h_prev, r, z, n, a = W_hn·h_prev + b_hn), the cotangents
+    (d_r, d_z, d_n, d_a) of the r and z pre-activations, of the n pre-activation and of a."""
+    d_n = g * (1.0 - z) * (1.0 - n * n)  # through tanh
+    d_z = g * (h_prev - n) * z * (1.0 - z)  # through sigmoid
+    d_r = d_n * a * r * (1.0 - r)
+    d_a = d_n * r  # = d(W_hn h + b_hn)
+    return d_r, d_z, d_n, d_a
+
+
 def _gru_bwd(dtype, param_rows, res, g_out, staged: bool = False):
     saved, w_h = res
     w_t = w_h.astype(dtype).T  # [3H, H]
@@ -405,10 +416,7 @@ def _gru_bwd(dtype, param_rows, res, g_out, staged: bool = False):
     for t in reversed(range(len(saved))):
         h_prev, r, z, n, a = saved[t]
         g = g + g_out[:, t].astype(jnp.float32)
-        d_n = g * (1.0 - z) * (1.0 - n * n)  # through tanh
-        d_z = g * (h_prev - n) * z * (1.0 - z)  # through sigmoid
-        d_r = d_n * a * r * (1.0 - r)
-        d_a = d_n * r  # = d(W_hn h + b_hn)
+        d_r, d_z, d_n, d_a = _gate_cotangents(g, h_prev, r, z, n, a)
         hh_t = jnp.concatenate([d_r, d_z, d_a], -1)
         if staged:  # materialise the step's cotangents once (see gru_recurrence_staged)
             hh_t, d_n = jax.lax.optimization_barrier((hh_t, d_n))
@@ -480,10 +488,7 @@ def _gru_bwd_onestack(dtype, param_rows, res, g_out):
     for t in reversed(range(len(saved))):
         h_prev, r, z, n, a = saved[t]
         g = g + g_out[:, t].astype(jnp.float32)
-        d_n = g * (1.0 - z) * (1.0 - n * n)
-        d_z = g * (h_prev - n) * z * (1.0 - z)
-        d_r = d_n * a * r * (1.0 - r)
-        d_a = d_n * r
+        d_r, d_z, d_n, d_a = _gate_cotangents(g, h_prev, r, z, n, a)
         d_xs.append(jnp.concatenate([d_r, d_z, d_n], -1))
         d_as.append(d_a[rows])
         hh_t = jnp.concatenate([d_r, d_z, d_a], -1)
@@ -586,10 +591,7 @@ def _gru_bwd_dus(dtype, param_rows, res, g_out):
     for t in reversed(range(len(saved))):
         h_prev, r, z, n, a = saved[t]
         g = g + g_out[:, t].astype(jnp.float32)
-        d_n = g * (1.0 - z) * (1.0 - n * n)
-        d_z = g * (h_prev - n) * z * (1.0 - z)
-        d_r = d_n * a * r * (1.0 - r)
-        d_a = d_n * r
+        d_r, d_z, d_n, d_a = _gate_cotangents(g, h_prev, r, z, n, a)
         d_xi = jax.lax.dynamic_update_slice(d_xi, jnp.concatenate([d_r, d_z, d_n], -1)[:, None], (0, t, 0))
         d_as = jax.lax.dynamic_update_slice(d_as, d_a[rows][:, None], (0, t, 0))
         h_ps = jax.lax.dynamic_update_slice(h_ps, h_prev[rows][:, None], (0, t, 0))
