@@ -496,6 +496,13 @@ def _gru_bwd_onestack(dtype, param_rows, res, g_out):
     d_xi = jnp.stack(d_xs[::-1], axis=1)  # [B, C, 3H]
     d_a = jnp.stack(d_as[::-1], axis=1)  # [P, C, H]
     h_prev = jnp.stack([s[0][rows] for s in saved], axis=1)  # [P, C, H]
+    return _onestack_grads(h_prev, d_xi, d_a, dtype, rows)
+
+
+def _onestack_grads(h_prev, d_xi, d_a, dtype, rows):
+    """(d_xi, d_w_h, d_b_hn) from onestack's arrays: h_prev and d_a [P, C, H] on the parameter
+    rows, d_xi = [d_r, d_z, d_n] [B, C, 3H] on all; the recurrent weight's gradient as
+    h_prevᵀ·d_xi[rows][..., :2H] and h_prevᵀ·d_a (shared by onestack and dus)."""
     p, c, hd = h_prev.shape
     hp = h_prev.reshape(p * c, hd).astype(dtype).T
     d_rz = d_xi[rows][..., :2 * hd].reshape(p * c, 2 * hd).astype(dtype)
@@ -597,12 +604,7 @@ def _gru_bwd_dus(dtype, param_rows, res, g_out):
         h_ps = jax.lax.dynamic_update_slice(h_ps, h_prev[rows][:, None], (0, t, 0))
         hh_t = jnp.concatenate([d_r, d_z, d_a], -1)
         g = g * z + jnp.dot(hh_t.astype(dtype), w_t, preferred_element_type=jnp.float32)
-    hp = h_ps.reshape(p * c, hd).astype(dtype).T
-    d_rz = d_xi[:p, :, :2 * hd].reshape(p * c, 2 * hd).astype(dtype)
-    d_w = jnp.concatenate([
-        jnp.dot(hp, d_rz, preferred_element_type=jnp.float32),
-        jnp.dot(hp, d_as.reshape(p * c, hd).astype(dtype), preferred_element_type=jnp.float32)], -1)
-    return d_xi, d_w, d_as.sum((0, 1))
+    return _onestack_grads(h_ps, d_xi, d_as, dtype, rows)
 
 
 gru_recurrence_dus.defvjp(_gru_fwd, _gru_bwd_dus)

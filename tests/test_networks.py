@@ -206,10 +206,10 @@ def test_restacked_grus_give_custom_grus_values(dt, param_rows, impl):
     xi, w, bn, w_out = _gru_case(11)
     f = {"custom": networks.gru_recurrence, "other": networks.ROWS_GRU[impl]}
 
-    def loss(impl):
-        return lambda x, ww, bb: (f[impl](x, ww, bb, dt, param_rows).astype(jnp.float32) * w_out).sum()
+    def loss(key):
+        return lambda x, ww, bb: (f[key](x, ww, bb, dt, param_rows).astype(jnp.float32) * w_out).sum()
 
-    g = {impl: jax.jit(jax.grad(loss(impl), (0, 1, 2)))(xi, w, bn) for impl in f}
+    g = {key: jax.jit(jax.grad(loss(key), (0, 1, 2)))(xi, w, bn) for key in f}
     if param_rows == 0:
         ga = jax.grad(lambda x, ww, bb: (networks._gru_forward(x, ww, bb, dt, False)[0] * w_out).sum(),
                       (0, 1, 2))(xi, w, bn)
