@@ -69,11 +69,18 @@ class NetworkConfig:
     (experiments/results/h200_lowres_bits_2026-12-25): not the default. "dus": "custom" whose
     backward writes each step's cotangents into [B, C, ·] buffers in place
     (``dynamic_update_slice``) instead of one fusion assembling the whole stack after the loop
-    (``networks.gru_recurrence_dus``; same values); not timed yet."""
-    view_towers: Literal["vmap", "loop"] = "vmap"
+    (``networks.gru_recurrence_dus``; same values): 352.0 against 388.7 updates/s at batch 256 on
+    the H100, 142.3 against 139.0 at 1024, because XLA folds the in-place writes back into
+    fusions that repeat the assembly (experiments/results/h100_dus_2026-12-25): not the default."""
+    view_towers: Literal["vmap", "loop"] = "loop"
     """Pixel encoder: the per-camera conv towers vmapped over the camera axis ("vmap": each conv
     becomes one grouped conv) or one ordinary conv per camera on its slice of the same stacked
-    parameters ("loop"). Same parameters and outputs; which is faster is for the GPU to say."""
+    parameters ("loop", the default since 2026-12-25). Same parameter tree, outputs and
+    gradients for the same parameters (tests/test_networks.py); the two initialise from the
+    key differently. The paper_pixels update ran 97.5 updates/s with "loop" against 69.1 with
+    "vmap" in one process on an H200: cuDNN's grouped convolutions spent 3.2 ms of each
+    update's kernel time slicing channels (nhwcSliceCKernel), while the per-camera convolutions
+    take its fast implicit-GEMM kernels (experiments/results/h200_pixel_towers_2026-12-25)."""
     encoder_sharing: Literal["separate", "critic", "joint"] = "separate"
     """AC3 only (chunk-wise BC has one network and trains its own encoder). "separate": actor,
     each critic and each target critic own an encoder (5 encoders). "critic": one encoder,

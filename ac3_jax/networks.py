@@ -225,7 +225,7 @@ class PixelEncoder(nn.Module):
     channels: Sequence[int] = (32, 64, 128, 256)
     view_dim: int = 256
     dtype: Dtype = jnp.float32
-    view_towers: str = "vmap"
+    view_towers: str = "loop"
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
@@ -342,7 +342,7 @@ ENCODER_SHARING = ("separate", "critic", "joint")
 
 
 def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str],
-                 dtype: Dtype = jnp.float32, view_towers: str = "vmap", param_rows: int = 0) -> nn.Module:
+                 dtype: Dtype = jnp.float32, view_towers: str = "loop", param_rows: int = 0) -> nn.Module:
     """``param_rows`` > 0 (``rows_limited``): state encoders only."""
     if kind == "state":
         return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys), dtype=dtype,

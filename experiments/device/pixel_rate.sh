@@ -3,7 +3,7 @@
 # updates/s, ≈ 40 ms per update, on an H200 in results/pix_2026-12-16): each piece of the update
 # with the paper_pixels encoder on synthetic images (encoder forward/backward, RandomShift, the
 # actor and critic passes), for the paper_pixels default (network.encoder_sharing=joint), the
-# same with the per-camera-loop conv towers, and the TD-only shared encoder (critic); then the
+# same with the camera-vmapped (grouped) conv towers, and the TD-only shared encoder (critic); then the
 # trainer's own pixel update (frame-stack gathers and augmentation included), joint against
 # critic, each with a jax.profiler read-out of its update (trace_stats.py, the row's "profile").
 # Why (2026-12-22): pixel AC3 with joint trained ≈ 16 updates/s per seed with 3 seeds
@@ -12,6 +12,9 @@
 # demos/saucepan_to_hob-2e435d9a.npz in the snapshot for step 2.
 # Step 2 also times RandomShift by edge-pad-and-crop (train.augment_impl=pad, the default until
 # 2026-12-24; "gather" ran 62.3 updates/s against its 58.8 on the H100, results/ln_gemm_2026-12-24).
+# Since 2026-12-25 (session 49) the default towers are the per-camera loop (97.5 updates/s
+# against vmap's 69.1 on an H200, results/h200_pixel_towers_2026-12-25), so v2 is the grouped
+# (camera-vmapped) form for comparison.
 # Usage (on the device, after the PREFIX line): experiments/device/pixel_rate.sh
 # (AC3_PIECES=0 skips step 1; AC3_T1 / AC3_T2 are the steps' timeouts in s, default 240 each)
 set -u
@@ -19,7 +22,7 @@ set -u
 export PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
 v1="bfloat16:fused:network.encoder_sharing=joint"
-v2="bfloat16:fused:network.encoder_sharing=joint,network.view_towers=loop"
+v2="bfloat16:fused:network.encoder_sharing=joint,network.view_towers=vmap"
 v3="bfloat16:fused:network.encoder_sharing=critic"
 v4="bfloat16:fused:network.encoder_sharing=joint,train.augment_impl=pad"
 if [ "${AC3_PIECES:-1}" = 1 ]; then  # AC3_PIECES=0: only step 2 (the trainer's update, profiled)
