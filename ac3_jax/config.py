@@ -81,6 +81,16 @@ class NetworkConfig:
     "vmap" in one process on an H200: cuDNN's grouped convolutions spent 3.2 ms of each
     update's kernel time slicing channels (nhwcSliceCKernel), while the per-camera convolutions
     take its fast implicit-GEMM kernels (experiments/results/h200_pixel_towers_2026-12-25)."""
+    conv_padding: Literal["same", "symmetric"] = "same"
+    """Pixel encoder: the padding of the towers' 3×3 stride-2 convs (``networks.conv_padding``).
+    "same" is Flax's "SAME", which pads an even input (84, 42) at the end only. "symmetric" pads
+    one pixel on each side, PyTorch's ``padding=1``. Output sizes and parameters are the same
+    either way, but the function differs by a one-pixel shift of the sampling grid. A cuDNN
+    conv pads both sides alike, so XLA's GPU pipeline runs a "same" conv on an even input
+    behind an explicit pad of that input, a copy. The paper_pixels update's H200 profile has a
+    1.3-ms `loop_pad_fusion` (experiments/results/h200_pixel_towers_2026-12-25), which may be
+    such a pad or the 12-channel input's alignment pad; only the GPU can say which.
+    "symmetric" is the candidate that would remove the first kind; not timed yet."""
     encoder_sharing: Literal["separate", "critic", "joint"] = "separate"
     """AC3 only (chunk-wise BC has one network and trains its own encoder). "separate": actor,
     each critic and each target critic own an encoder (5 encoders). "critic": one encoder,
@@ -391,6 +401,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
     need(cfg.network.dtype in ("float32", "bfloat16"), f"network.dtype={cfg.network.dtype!r}; allowed: 'float32', 'bfloat16'")
     need(cfg.network.view_towers in ("vmap", "loop"),
          f"network.view_towers={cfg.network.view_towers!r}; allowed: 'vmap', 'loop'")
+    need(cfg.network.conv_padding in ("same", "symmetric"),
+         f"network.conv_padding={cfg.network.conv_padding!r}; allowed: 'same', 'symmetric'")
     need(cfg.network.encoder_sharing in ("separate", "critic", "joint"),
          f"network.encoder_sharing={cfg.network.encoder_sharing!r}; allowed: 'separate', 'critic', 'joint'")
     need(not (cfg.method == "ac3" and cfg.network.encoder_sharing != "separate" and not a.fused_update),

@@ -226,6 +226,7 @@ class PixelEncoder(nn.Module):
     view_dim: int = 256
     dtype: Dtype = jnp.float32
     view_towers: str = "loop"
+    conv_padding: str = "same"
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
@@ -237,10 +238,11 @@ class PixelEncoder(nn.Module):
         # the camera axis (JAX turns each conv into a grouped conv); "loop": one ordinary conv
         # per camera on its slice of the same parameters.
         x = x.reshape((b, cams) + pix.shape[2:])
+        padding = conv_padding(self.conv_padding)
         if self.view_towers == "vmap":
-            towers = _ViewTowers(self.channels, self.view_dim, self.dtype, name="views")
+            towers = _ViewTowers(self.channels, self.view_dim, self.dtype, padding, name="views")
         elif self.view_towers == "loop":
-            towers = _ViewTowersLoop(self.channels, self.view_dim, self.dtype, name="views")
+            towers = _ViewTowersLoop(self.channels, self.view_dim, self.dtype, padding, name="views")
         else:
             raise ValueError(f"network.view_towers must be one of ('vmap', 'loop'), got {self.view_towers!r}")
         views = towers(x)  # [B, cams, view_dim]
@@ -251,15 +253,33 @@ class PixelEncoder(nn.Module):
         return mlp_block(fused, self.feature_dim, "fuse1", self.dtype)
 
 
+CONV_PADDINGS = ("same", "symmetric")
+
+
+def conv_padding(kind: str):
+    """The towers' 3×3 stride-2 conv padding (``network.conv_padding``). "same": Flax/TF "SAME",
+    which on an even input (84, 42) pads one row and column at the end only. "symmetric": one on
+    each side, PyTorch's ``padding=1``. Both give the same output sizes (84 → 42 → 21 → 11 → 6)
+    and so the same parameters; the sampling grid is shifted by a pixel, so the function
+    differs. A cuDNN conv pads both sides alike, so on the GPU XLA runs "same" on an even
+    input as an explicit pad of that input (a copy) before the conv."""
+    if kind == "same":
+        return "SAME"
+    if kind == "symmetric":
+        return ((1, 1), (1, 1))
+    raise ValueError(f"network.conv_padding must be one of {CONV_PADDINGS}, got {kind!r}")
+
+
 class _ViewTower(nn.Module):
     channels: Sequence[int]
     view_dim: int
     dtype: Dtype = jnp.float32
+    padding: Any = "SAME"
 
     @nn.compact
     def __call__(self, v: jax.Array) -> jax.Array:  # [B, H, W, ch]
         for i, ch in enumerate(self.channels):
-            v = nn.Conv(ch, (3, 3), strides=(2, 2), padding="SAME", dtype=self.dtype, name=f"conv{i}")(v)
+            v = nn.Conv(ch, (3, 3), strides=(2, 2), padding=self.padding, dtype=self.dtype, name=f"conv{i}")(v)
             v = nn.LayerNorm(dtype=self.dtype, name=f"conv{i}_ln")(v)
             v = nn.silu(v)
         v = v.reshape((v.shape[0], -1))
@@ -295,6 +315,7 @@ class _ViewTowersLoop(nn.Module):
     channels: Sequence[int]
     view_dim: int
     dtype: Dtype = jnp.float32
+    padding: Any = "SAME"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # [B, cams, H, W, ch]
@@ -318,7 +339,7 @@ class _ViewTowersLoop(nn.Module):
         for c in range(cams):
             v = x[:, c]
             for i, ch in enumerate(self.channels):
-                conv = nn.Conv(ch, (3, 3), strides=(2, 2), padding="SAME", dtype=self.dtype)
+                conv = nn.Conv(ch, (3, 3), strides=(2, 2), padding=self.padding, dtype=self.dtype)
                 v = apply(conv, f"conv{i}", (3, 3, v.shape[-1], ch), c, v)
                 v = nn.silu(apply(nn.LayerNorm(dtype=self.dtype), f"conv{i}_ln", None, c, v))
             v = v.reshape((v.shape[0], -1))
@@ -342,7 +363,8 @@ ENCODER_SHARING = ("separate", "critic", "joint")
 
 
 def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str],
-                 dtype: Dtype = jnp.float32, view_towers: str = "loop", param_rows: int = 0) -> nn.Module:
+                 dtype: Dtype = jnp.float32, view_towers: str = "loop", param_rows: int = 0,
+                 conv_padding: str = "same") -> nn.Module:
     """``param_rows`` > 0 (``rows_limited``): state encoders only."""
     if kind == "state":
         return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys), dtype=dtype,
@@ -351,7 +373,8 @@ def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[
         raise ValueError("agent.joint_pass='rows' needs state observations or a shared encoder "
                          "(network.encoder_sharing 'critic' or 'joint')")
     if kind == "pixels":
-        return PixelEncoder(hidden=hidden, feature_dim=feature_dim, dtype=dtype, view_towers=view_towers)
+        return PixelEncoder(hidden=hidden, feature_dim=feature_dim, dtype=dtype, view_towers=view_towers,
+                            conv_padding=conv_padding)
     raise ValueError(f"encoder kind must be one of ('state', 'pixels'), got {kind!r}")
 
 

@@ -87,17 +87,16 @@ def test_update_breakdown_pixels_and_view_tower_option(tmp_path):
     cmd = [sys.executable, str(ROOT / "experiments/bench/update_breakdown.py"), "--small", "--obs", "pixels",
            "--image-size", "16", "--batch-size", "4", "--reps", "2", "--repeats", "1",
            "--pieces", "encoder_fwd", "random_shift",
-           "--variants", "bfloat16:fused:network.view_towers=loop", "--out", str(out)]
+           "--variants", "bfloat16:fused:network.view_towers=vmap", "--out", str(out)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
                        env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     res = json.loads(out.read_text())
     assert res["obs"] == "pixels"
     rows = res["rows"]
-    # one variant (the vmapped towers' pieces cost the same to check; test_networks compares
-    # the two tower forms)
+    # one variant, the towers that are not the default (test_networks compares the two forms)
     assert [(r["variant"].split(":")[-1], r["piece"]) for r in rows] == [
-        ("network.view_towers=loop", "encoder_fwd"), ("network.view_towers=loop", "random_shift")]
+        ("network.view_towers=vmap", "encoder_fwd"), ("network.view_towers=vmap", "random_shift")]
     assert all(r["ms"] > 0 and r["kernels"] > 0 for r in rows)
 
 
@@ -113,6 +112,16 @@ def test_pallas_tile_variant_options_parse_and_are_refused_without_pallas():
         parse_variant("bfloat16:fused:pallas.cols=32")
     with pytest.raises(SystemExit, match=r"pallas.rows='48'.*allowed: 16, 32, 64"):
         parse_variant("bfloat16:fused:network.gru_impl=pallas,pallas.rows=48")
+
+
+def test_conv_padding_variant_parses_and_bad_values_are_refused():
+    sys.path.insert(0, str(ROOT))
+    from experiments.bench.train_throughput import parse_variant
+
+    _, _, extra = parse_variant("bfloat16:fused:network.encoder_sharing=joint,network.conv_padding=symmetric")
+    assert extra["network"] == {"encoder_sharing": "joint", "conv_padding": "symmetric"}
+    with pytest.raises(SystemExit, match=r"network.conv_padding='valid'.*allowed: same, symmetric"):
+        parse_variant("bfloat16:fused:network.conv_padding=valid")
 
 
 def test_side_streams_variant_parses():

@@ -248,6 +248,45 @@ def test_pixel_view_towers_loop_equals_vmap():
     assert 0.5 < float(k_l.std() / k_v.std()) < 2.0
 
 
+@pytest.mark.parametrize("towers", ["loop", "vmap"])
+def test_pixel_conv_padding_symmetric_matches_a_numpy_conv(towers):
+    """network.conv_padding="symmetric": each tower conv is a 3×3 stride-2 conv with one pixel
+    of zeros on every side (checked against a NumPy loop on one camera's first conv), the
+    output sizes and parameter tree are "same"'s (84 → 42 → 21 → 11 → 6), the two forms of
+    the towers agree, and the function differs from "same"'s (the grid is shifted)."""
+    obs = {"proprio": jnp.ones((2, 5)),
+           "pixels": jax.random.randint(jax.random.PRNGKey(3), (2, 2, 84, 84, 3), 0, 256).astype(jnp.uint8)}
+    mk = lambda pad, t=towers: networks.PixelEncoder(hidden=16, feature_dim=8, channels=(4, 4, 4, 4),
+                                                     view_dim=8, view_towers=t, conv_padding=pad)
+    p_same = mk("same").init(jax.random.PRNGKey(1), obs)["params"]
+    p_sym = mk("symmetric").init(jax.random.PRNGKey(1), obs)["params"]
+    assert jax.tree.map(jnp.shape, p_same) == jax.tree.map(jnp.shape, p_sym)
+    out_sym, out_same = mk("symmetric").apply({"params": p_same}, obs), mk("same").apply({"params": p_same}, obs)
+    other = "vmap" if towers == "loop" else "loop"
+    np.testing.assert_allclose(mk("symmetric", other).apply({"params": p_same}, obs), out_sym,
+                               rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(out_sym - out_same).max()) > 1e-4
+    # Camera 1's tower (vmap's per-camera module on its parameter slice; both forms agree, see
+    # above): its first conv against a NumPy loop with one pixel of zeros on each side.
+    tower = networks._ViewTower((4, 4, 4, 4), 8, padding=networks.conv_padding("symmetric"))
+    p1 = jax.tree.map(lambda a: a[1], p_same["views"])
+    x = obs["pixels"][:, 1].astype(jnp.float32) / 255.0 - 0.5
+    _, inter = tower.apply({"params": p1}, x, capture_intermediates=True)
+    got = np.asarray(inter["intermediates"]["conv0"]["__call__"][0], np.float64)
+    kern = np.asarray(p1["conv0"]["kernel"], np.float64)  # [3, 3, 3, 4]
+    xp = np.pad(np.asarray(x, np.float64), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    ref = np.zeros((2, 42, 42, 4))
+    for i in range(42):
+        for j in range(42):
+            ref[:, i, j] = np.einsum("bhwc,hwco->bo", xp[:, 2 * i:2 * i + 3, 2 * j:2 * j + 3], kern)
+    ref += np.asarray(p1["conv0"]["bias"], np.float64)
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4)
+    sizes = [np.asarray(inter["intermediates"][f"conv{k}"]["__call__"][0]).shape[1] for k in range(4)]
+    assert sizes == [42, 21, 11, 6]
+    with pytest.raises(ValueError, match="network.conv_padding"):
+        mk("valid").init(jax.random.PRNGKey(1), obs)
+
+
 def test_pallas_gru_matches_numpy_and_the_custom_gru(monkeypatch):
     """network.gru_impl="pallas" (one Pallas kernel per step, run by Pallas' interpreter on the
     CPU): forward and all three gradients equal the NumPy reference, with rows that need padding

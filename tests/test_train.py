@@ -180,6 +180,7 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(augment_impl="roll"), "augment_impl"),
         (dict(network=NetworkConfig(ln_impl="apex")), "network.ln_impl"),
         (dict(network=NetworkConfig(goal_latent="cosine")), "network.goal_latent"),
+        (dict(network=NetworkConfig(conv_padding="valid")), "network.conv_padding"),
         (dict(actor_demo_fraction=0.5), "actor_demo_fraction"),  # needs actor_batch='success'
         (dict(actor_demo_fraction=1.5, agent=AgentConfig(actor_batch="success")), "actor_demo_fraction"),
         (dict(method="bc", agent=AgentConfig(act_ascent_steps=2)), "agent.act_ascent_steps"),

@@ -10,8 +10,11 @@
 # vmapped on the H100, pixel BC 35-48 (results/pixjoint_t_2026-12-22, pixbc15_2026-12-22),
 # and that rate caps a session's pixel AC3 at ≈ 18k steps. Needs
 # demos/saucepan_to_hob-2e435d9a.npz in the snapshot for step 2.
-# Step 2 also times RandomShift by edge-pad-and-crop (train.augment_impl=pad, the default until
-# 2026-12-24; "gather" ran 62.3 updates/s against its 58.8 on the H100, results/ln_gemm_2026-12-24).
+# Step 2 also times network.conv_padding=symmetric (one pixel of zeros on each side, PyTorch's
+# padding=1, instead of "SAME", which pads an even input at the end only and so, on the GPU,
+# runs behind an explicit pad copy; since 2026-12-25). Until then it timed RandomShift by
+# edge-pad-and-crop (train.augment_impl=pad: 60.6 against gather's 66.0 on the H100,
+# results/h100_pixel_2026-12-25).
 # Since 2026-12-25 (session 49) the default towers are the per-camera loop (97.5 updates/s
 # against vmap's 69.1 on an H200, results/h200_pixel_towers_2026-12-25), so v2 is the grouped
 # (camera-vmapped) form for comparison.
@@ -24,7 +27,7 @@ mkdir -p "$OUT"
 v1="bfloat16:fused:network.encoder_sharing=joint"
 v2="bfloat16:fused:network.encoder_sharing=joint,network.view_towers=vmap"
 v3="bfloat16:fused:network.encoder_sharing=critic"
-v4="bfloat16:fused:network.encoder_sharing=joint,train.augment_impl=pad"
+v4="bfloat16:fused:network.encoder_sharing=joint,network.conv_padding=symmetric"
 if [ "${AC3_PIECES:-1}" = 1 ]; then  # AC3_PIECES=0: only step 2 (the trainer's update, profiled)
   timeout "${AC3_T1:-240}" python3 experiments/bench/update_breakdown.py --obs pixels --reps 20 \
     --variants "$v1" "$v2" "$v3" --out "$OUT/update_breakdown_pixels.json"
