@@ -91,6 +91,14 @@ class NetworkConfig:
     1.3-ms `loop_pad_fusion` (experiments/results/h200_pixel_towers_2026-12-25), which may be
     such a pad or the 12-channel input's alignment pad; only the GPU can say which.
     "symmetric" is the candidate that would remove the first kind; not timed yet."""
+    pad_input_channels: int = 0
+    """Pixel encoder, with view_towers = "loop": > 0 appends zero channels to the first conv's
+    input (3 colours × frame_stack = 12 in paper_pixels) up to a multiple of this, and zeros to
+    its kernel's input axis, so no output or gradient value changes and the parameters keep
+    their shape (0: off). 8 or 16 would meet cuDNN's channel alignment. In the H200 profile of
+    the loop towers, cuDNN ran `nhwcAddPaddingKernel` (30 launches, 1.1 ms an update) and XLA a
+    1.3-ms pad fusion (experiments/results/h200_pixel_towers_2026-12-25); this is the
+    candidate for the first and perhaps the second. Not timed yet."""
     encoder_sharing: Literal["separate", "critic", "joint"] = "separate"
     """AC3 only (chunk-wise BC has one network and trains its own encoder). "separate": actor,
     each critic and each target critic own an encoder (5 encoders). "critic": one encoder,
@@ -403,6 +411,11 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          f"network.view_towers={cfg.network.view_towers!r}; allowed: 'vmap', 'loop'")
     need(cfg.network.conv_padding in ("same", "symmetric"),
          f"network.conv_padding={cfg.network.conv_padding!r}; allowed: 'same', 'symmetric'")
+    need(cfg.network.pad_input_channels >= 0,
+         f"network.pad_input_channels={cfg.network.pad_input_channels} must be >= 0 (0: off)")
+    need(cfg.network.pad_input_channels == 0 or cfg.network.view_towers == "loop",
+         f"network.pad_input_channels={cfg.network.pad_input_channels} needs network.view_towers='loop' "
+         f"(got {cfg.network.view_towers!r})")
     need(cfg.network.encoder_sharing in ("separate", "critic", "joint"),
          f"network.encoder_sharing={cfg.network.encoder_sharing!r}; allowed: 'separate', 'critic', 'joint'")
     need(not (cfg.method == "ac3" and cfg.network.encoder_sharing != "separate" and not a.fused_update),

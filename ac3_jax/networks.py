@@ -227,6 +227,7 @@ class PixelEncoder(nn.Module):
     dtype: Dtype = jnp.float32
     view_towers: str = "loop"
     conv_padding: str = "same"
+    pad_input_channels: int = 0
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
@@ -239,10 +240,14 @@ class PixelEncoder(nn.Module):
         # per camera on its slice of the same parameters.
         x = x.reshape((b, cams) + pix.shape[2:])
         padding = conv_padding(self.conv_padding)
+        if self.pad_input_channels < 0 or (self.pad_input_channels and self.view_towers != "loop"):
+            raise ValueError(f"network.pad_input_channels={self.pad_input_channels} must be >= 0, and > 0 "
+                             f"needs network.view_towers='loop' (got {self.view_towers!r})")
         if self.view_towers == "vmap":
             towers = _ViewTowers(self.channels, self.view_dim, self.dtype, padding, name="views")
         elif self.view_towers == "loop":
-            towers = _ViewTowersLoop(self.channels, self.view_dim, self.dtype, padding, name="views")
+            towers = _ViewTowersLoop(self.channels, self.view_dim, self.dtype, padding,
+                                     self.pad_input_channels, name="views")
         else:
             raise ValueError(f"network.view_towers must be one of ('vmap', 'loop'), got {self.view_towers!r}")
         views = towers(x)  # [B, cams, view_dim]
@@ -316,6 +321,9 @@ class _ViewTowersLoop(nn.Module):
     view_dim: int
     dtype: Dtype = jnp.float32
     padding: Any = "SAME"
+    # > 0: the first conv sees its input channels zero-padded to a multiple of this, its kernel
+    # likewise (network.pad_input_channels); the parameters keep the unpadded shape.
+    pad_input_channels: int = 0
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # [B, cams, H, W, ch]
@@ -325,22 +333,30 @@ class _ViewTowersLoop(nn.Module):
         zeros, ones = nn.initializers.zeros, nn.initializers.ones
         stacked = {}
 
-        def apply(layer, name: str, kernel_shape, c: int, v: jax.Array) -> jax.Array:
+        def apply(layer, name: str, kernel_shape, c: int, v: jax.Array, pad_in: int = 0) -> jax.Array:
             """``layer`` on camera c's slice of the stacked parameters ``name``, declared at
-            camera 0 from the input's own shape (kernel_shape None: a LayerNorm)."""
+            camera 0 from the input's own shape (kernel_shape None: a LayerNorm). pad_in > 0 (a
+            conv): ``pad_in`` zero channels appended to the input and to the kernel's input axis,
+            which changes no output value."""
             if name not in stacked:
                 width = v.shape[-1] if kernel_shape is None else kernel_shape[-1]
                 shapes = ({"scale": (ones, (width,))} if kernel_shape is None
                           else {"kernel": (kernel_init, kernel_shape)})
                 stacked[name] = _Stacked({**shapes, "bias": (zeros, (width,))}, cams, name=name)()
-            return layer.apply({"params": {k: p[c] for k, p in stacked[name].items()}}, v)
+            params = {k: p[c] for k, p in stacked[name].items()}
+            if pad_in:
+                params["kernel"] = jnp.pad(params["kernel"], ((0, 0), (0, 0), (0, pad_in), (0, 0)))
+                v = jnp.pad(v, ((0, 0), (0, 0), (0, 0), (0, pad_in)))
+            return layer.apply({"params": params}, v)
 
         outs = []
         for c in range(cams):
             v = x[:, c]
             for i, ch in enumerate(self.channels):
                 conv = nn.Conv(ch, (3, 3), strides=(2, 2), padding=self.padding, dtype=self.dtype)
-                v = apply(conv, f"conv{i}", (3, 3, v.shape[-1], ch), c, v)
+                align = self.pad_input_channels if i == 0 else 0
+                pad_in = (-v.shape[-1]) % align if align else 0
+                v = apply(conv, f"conv{i}", (3, 3, v.shape[-1], ch), c, v, pad_in)
                 v = nn.silu(apply(nn.LayerNorm(dtype=self.dtype), f"conv{i}_ln", None, c, v))
             v = v.reshape((v.shape[0], -1))
             dense = nn.Dense(self.view_dim, dtype=self.dtype)
@@ -364,7 +380,7 @@ ENCODER_SHARING = ("separate", "critic", "joint")
 
 def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str],
                  dtype: Dtype = jnp.float32, view_towers: str = "loop", param_rows: int = 0,
-                 conv_padding: str = "same") -> nn.Module:
+                 conv_padding: str = "same", pad_input_channels: int = 0) -> nn.Module:
     """``param_rows`` > 0 (``rows_limited``): state encoders only."""
     if kind == "state":
         return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys), dtype=dtype,
@@ -374,7 +390,7 @@ def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[
                          "(network.encoder_sharing 'critic' or 'joint')")
     if kind == "pixels":
         return PixelEncoder(hidden=hidden, feature_dim=feature_dim, dtype=dtype, view_towers=view_towers,
-                            conv_padding=conv_padding)
+                            conv_padding=conv_padding, pad_input_channels=pad_input_channels)
     raise ValueError(f"encoder kind must be one of ('state', 'pixels'), got {kind!r}")
 
 

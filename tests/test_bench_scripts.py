@@ -114,7 +114,7 @@ def test_pallas_tile_variant_options_parse_and_are_refused_without_pallas():
         parse_variant("bfloat16:fused:network.gru_impl=pallas,pallas.rows=48")
 
 
-def test_conv_padding_variant_parses_and_bad_values_are_refused():
+def test_conv_padding_and_channel_pad_variants_parse_and_bad_values_are_refused():
     sys.path.insert(0, str(ROOT))
     from experiments.bench.train_throughput import parse_variant
 
@@ -122,6 +122,9 @@ def test_conv_padding_variant_parses_and_bad_values_are_refused():
     assert extra["network"] == {"encoder_sharing": "joint", "conv_padding": "symmetric"}
     with pytest.raises(SystemExit, match=r"network.conv_padding='valid'.*allowed: same, symmetric"):
         parse_variant("bfloat16:fused:network.conv_padding=valid")
+    assert parse_variant("bfloat16:fused:network.pad_input_channels=16")[2]["network"] == {"pad_input_channels": 16}
+    with pytest.raises(SystemExit, match=r"network.pad_input_channels='12'.*allowed: 0, 8, 16"):
+        parse_variant("bfloat16:fused:network.pad_input_channels=12")
 
 
 def test_side_streams_variant_parses():

@@ -287,6 +287,32 @@ def test_pixel_conv_padding_symmetric_matches_a_numpy_conv(towers):
         mk("valid").init(jax.random.PRNGKey(1), obs)
 
 
+def test_pixel_pad_input_channels_changes_no_value_and_pads_the_first_conv():
+    """network.pad_input_channels (loop towers): the first conv runs on the input's channels
+    zero-padded to a multiple of the setting (6 → 8 here, seen in the jaxpr), with the same
+    parameter tree, outputs and gradients as without; refused with the vmapped towers."""
+    obs = {"proprio": jnp.ones((2, 5)),
+           "pixels": jax.random.randint(jax.random.PRNGKey(4), (2, 2, 16, 16, 6), 0, 256).astype(jnp.uint8)}
+    mk = lambda pad, t="loop": networks.PixelEncoder(hidden=16, feature_dim=8, channels=(4, 8), view_dim=8,
+                                                     view_towers=t, pad_input_channels=pad)
+    p0 = mk(0).init(jax.random.PRNGKey(1), obs)["params"]
+    p8 = mk(8).init(jax.random.PRNGKey(1), obs)["params"]
+    assert jax.tree.map(jnp.shape, p0) == jax.tree.map(jnp.shape, p8)
+    np.testing.assert_allclose(mk(8).apply({"params": p0}, obs), mk(0).apply({"params": p0}, obs),
+                               rtol=1e-5, atol=1e-6)
+    f = lambda pad: lambda p: (mk(pad).apply({"params": p}, obs) ** 2).sum()
+    for a, b in zip(jax.tree.leaves(jax.grad(f(0))(p0)), jax.tree.leaves(jax.grad(f(8))(p0))):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+
+    def conv_in_channels(pad):
+        jaxpr = jax.make_jaxpr(lambda p: mk(pad).apply({"params": p}, obs))(p0)
+        return sorted({e.invars[0].aval.shape[-1] for e in jaxpr.jaxpr.eqns
+                       if e.primitive.name == "conv_general_dilated"})
+    assert conv_in_channels(0) == [4, 6] and conv_in_channels(8) == [4, 8]
+    with pytest.raises(ValueError, match="network.pad_input_channels"):
+        mk(8, "vmap").init(jax.random.PRNGKey(1), obs)
+
+
 def test_pallas_gru_matches_numpy_and_the_custom_gru(monkeypatch):
     """network.gru_impl="pallas" (one Pallas kernel per step, run by Pallas' interpreter on the
     CPU): forward and all three gradients equal the NumPy reference, with rows that need padding

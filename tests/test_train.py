@@ -181,6 +181,8 @@ def test_corrupt_checkpoint_refused(probe, tmp_path):
         (dict(network=NetworkConfig(ln_impl="apex")), "network.ln_impl"),
         (dict(network=NetworkConfig(goal_latent="cosine")), "network.goal_latent"),
         (dict(network=NetworkConfig(conv_padding="valid")), "network.conv_padding"),
+        (dict(network=NetworkConfig(pad_input_channels=-8)), "network.pad_input_channels"),
+        (dict(network=NetworkConfig(view_towers="vmap", pad_input_channels=8)), "network.pad_input_channels"),
         (dict(actor_demo_fraction=0.5), "actor_demo_fraction"),  # needs actor_batch='success'
         (dict(actor_demo_fraction=1.5, agent=AgentConfig(actor_batch="success")), "actor_demo_fraction"),
         (dict(method="bc", agent=AgentConfig(act_ascent_steps=2)), "agent.act_ascent_steps"),
@@ -235,11 +237,15 @@ def test_make_train_smoke(tmp_path):
     assert any((run_dir / "tb").iterdir())
 
 
-@pytest.mark.parametrize("sharing", ["separate", "critic", "joint"])
-def test_pixel_training_smoke(tmp_path, sharing):
+@pytest.mark.parametrize("sharing, net_options", [
+    ("separate", {}), ("critic", {}), ("joint", {}),
+    ("joint", {"conv_padding": "symmetric", "pad_input_channels": 16})])
+def test_pixel_training_smoke(tmp_path, sharing, net_options):
     """Pixel mode end to end on the probe's 8×8 camera: frame stacking at acting and sampling
     time, RandomShift, the multi-view CNN in actor, critics and goal net (or one CNN for actor
-    and critics, network.encoder_sharing='critic' or 'joint'); finite metrics."""
+    and critics, network.encoder_sharing='critic' or 'joint'); finite metrics. The last case
+    also runs the pixel-speed options network.conv_padding and network.pad_input_channels
+    through the trainer."""
     from envs.core import BatchEnv
     from envs.demo_store import _probe_demos, to_padded_arrays
     from envs.tasks.probe import ProbeCountdown
@@ -249,7 +255,7 @@ def test_pixel_training_smoke(tmp_path, sharing):
     demos = DemoArrays(**to_padded_arrays(_probe_demos(2, 0, {"length": 6, "obs": "pixels"})))
     assert demos.obs["pixels"].dtype == np.uint8 and demos.obs["pixels"].shape[2:] == (1, 8, 8, 3)
     cfg = tiny_config(tmp_path, obs="pixels", frame_stack=3, augment_pad=1, total_env_steps=16)
-    cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, encoder_sharing=sharing))
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, encoder_sharing=sharing, **net_options))
     tr = Trainer(cfg, lambda n: BatchEnv(env, n), demos)
     ts, const, _ = tr.init(jax.random.PRNGKey(0))
     # The actor's first conv sees 3 frames x 3 colours.

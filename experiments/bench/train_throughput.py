@@ -112,7 +112,7 @@ VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_j
                    "network.gru_impl": networks.GRU_IMPLS,
                    "network.ln_impl": ("flax", "custom", "gemm"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic", "joint"),
-                   "network.conv_padding": ("same", "symmetric"),
+                   "network.conv_padding": ("same", "symmetric"), "network.pad_input_channels": ("0", "8", "16"),
                    # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)
                    "pallas.rows": ("16", "32", "64"), "pallas.cols": ("16", "32", "64", "128"),
                    "pallas.warps": ("1", "2", "4", "8")}
@@ -140,6 +140,9 @@ def parse_variant(v: str) -> tuple[str, bool, dict]:
             continue
         if group == "train":
             extra[group][field] = val if field == "augment_impl" else int(val)
+            continue
+        if key == "network.pad_input_channels":
+            extra[group][field] = int(val)
             continue
         extra[group][field] = (val == "true") if VARIANT_OPTIONS[key] == ("true", "false") else val
     if extra["pallas"] and extra["network"].get("gru_impl") != "pallas":
@@ -236,7 +239,8 @@ def main():
                        **({"pallas_tile": {k: getattr(gru_pallas, k) for k in PALLAS_TILE.values()}}
                           if cfg.network.gru_impl == "pallas" else {}), "flat_optimizer": cfg.agent.flat_optimizer,
                        "obs": cfg.obs, "view_towers": cfg.network.view_towers,
-                       "conv_padding": cfg.network.conv_padding, "encoder_sharing": cfg.network.encoder_sharing,
+                       "conv_padding": cfg.network.conv_padding, "pad_input_channels": cfg.network.pad_input_channels,
+                       "encoder_sharing": cfg.network.encoder_sharing,
                        "vmapped_seeds": S, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
                        "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs * S}
                 print(json.dumps(row), flush=True)

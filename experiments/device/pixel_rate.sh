@@ -14,7 +14,9 @@
 # padding=1, instead of "SAME", which pads an even input at the end only and so, on the GPU,
 # runs behind an explicit pad copy; since 2026-12-25). Until then it timed RandomShift by
 # edge-pad-and-crop (train.augment_impl=pad: 60.6 against gather's 66.0 on the H100,
-# results/h100_pixel_2026-12-25).
+# results/h100_pixel_2026-12-25). And network.pad_input_channels=16 (the 12 input channels
+# zero-padded to cuDNN's alignment, same values; since 2026-12-25). Four rows: give step 2
+# AC3_T2=320 (three rows took ≈ 200 s on the H100).
 # Since 2026-12-25 (session 49) the default towers are the per-camera loop (97.5 updates/s
 # against vmap's 69.1 on an H200, results/h200_pixel_towers_2026-12-25), so v2 is the grouped
 # (camera-vmapped) form for comparison.
@@ -28,6 +30,7 @@ v1="bfloat16:fused:network.encoder_sharing=joint"
 v2="bfloat16:fused:network.encoder_sharing=joint,network.view_towers=vmap"
 v3="bfloat16:fused:network.encoder_sharing=critic"
 v4="bfloat16:fused:network.encoder_sharing=joint,network.conv_padding=symmetric"
+v5="bfloat16:fused:network.encoder_sharing=joint,network.pad_input_channels=16"
 if [ "${AC3_PIECES:-1}" = 1 ]; then  # AC3_PIECES=0: only step 2 (the trainer's update, profiled)
   timeout "${AC3_T1:-240}" python3 experiments/bench/update_breakdown.py --obs pixels --reps 20 \
     --variants "$v1" "$v2" "$v3" --out "$OUT/update_breakdown_pixels.json"
@@ -35,7 +38,7 @@ if [ "${AC3_PIECES:-1}" = 1 ]; then  # AC3_PIECES=0: only step 2 (the trainer's 
 fi
 timeout "${AC3_T2:-240}" python3 experiments/bench/train_throughput.py --preset paper_pixels \
   --env-options '{"image_size": 84, "obs": "pixels"}' --batch-sizes 256 --no-iteration \
-  --updates 20 --repeats 2 --variants "$v1" "$v4" "$v3" --profile /tmp/prof_pix \
+  --updates 20 --repeats 2 --variants "$v1" "$v4" "$v5" "$v3" --profile /tmp/prof_pix \
   --out "$OUT/train_throughput_pixels.json"
 echo "train_throughput rc=$?"
 ls -la "$OUT"
