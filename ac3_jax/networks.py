@@ -349,14 +349,14 @@ class _ViewTowersLoop(nn.Module):
                 v = jnp.pad(v, ((0, 0), (0, 0), (0, 0), (0, pad_in)))
             return layer.apply({"params": params}, v)
 
+        # zero channels that bring the first conv's input to a multiple of pad_input_channels
+        pad0 = (-x.shape[-1]) % self.pad_input_channels if self.pad_input_channels else 0
         outs = []
         for c in range(cams):
             v = x[:, c]
             for i, ch in enumerate(self.channels):
                 conv = nn.Conv(ch, (3, 3), strides=(2, 2), padding=self.padding, dtype=self.dtype)
-                align = self.pad_input_channels if i == 0 else 0
-                pad_in = (-v.shape[-1]) % align if align else 0
-                v = apply(conv, f"conv{i}", (3, 3, v.shape[-1], ch), c, v, pad_in)
+                v = apply(conv, f"conv{i}", (3, 3, v.shape[-1], ch), c, v, pad0 if i == 0 else 0)
                 v = nn.silu(apply(nn.LayerNorm(dtype=self.dtype), f"conv{i}_ln", None, c, v))
             v = v.reshape((v.shape[0], -1))
             dense = nn.Dense(self.view_dim, dtype=self.dtype)

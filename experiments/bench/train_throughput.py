@@ -135,16 +135,11 @@ def parse_variant(v: str) -> tuple[str, bool, dict]:
         if val not in VARIANT_OPTIONS[key]:
             raise SystemExit(f"--variants: {key}={val!r} in {v!r}; allowed: {', '.join(VARIANT_OPTIONS[key])}")
         group, field = key.split(".")
-        if group == "pallas":
-            extra[group][PALLAS_TILE[key]] = int(val)
-            continue
-        if group == "train":
-            extra[group][field] = val if field == "augment_impl" else int(val)
-            continue
-        if key == "network.pad_input_channels":
-            extra[group][field] = int(val)
-            continue
-        extra[group][field] = (val == "true") if VARIANT_OPTIONS[key] == ("true", "false") else val
+        # An option's type follows from its allowed values: true/false, all integers, or names.
+        allowed = VARIANT_OPTIONS[key]
+        value = ((val == "true") if allowed == ("true", "false")
+                 else int(val) if all(a.isdigit() for a in allowed) else val)
+        extra[group][PALLAS_TILE[key] if group == "pallas" else field] = value
     if extra["pallas"] and extra["network"].get("gru_impl") != "pallas":
         raise SystemExit(f"--variants: {v!r} sets the Pallas tile without network.gru_impl=pallas")
     return dtype, order == "fused", extra
