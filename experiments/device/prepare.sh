@@ -35,12 +35,14 @@ rm -rf .snap && mkdir .snap && git archive HEAD -- . ':(exclude)experiments/resu
 mkdir -p .snap/experiments/results .snap/demos && cp demos/*.npz .snap/demos/
 echo "snapshot of $(git rev-parse --short HEAD) in .snap ($(du -sh .snap | cut -f1)); carry .whl .snap .vendor"
 # What the device tool will count: the tracked tree, untracked files git does not ignore, and
-# the carried folders (limit 64 MiB).
-kib() { du -sk "$@" 2>/dev/null | awk '{s += $1} END {print s + 0}'; }
+# the carried folders (limit 64 MiB), as bytes that travel, so apparent sizes: du's default
+# (4-KiB blocks) counted the ~2,000 small files of experiments/results/ at 32 MiB where they
+# hold 26, and refused a carry of 59 MiB as 65 (2026-12-25).
+kib() { du -sk --apparent-size "$@" 2>/dev/null | awk '{s += $1} END {print s + 0}'; }
 # du reads the whole list (xargs split it into several du runs, and `tail -n 1` then kept only
 # the last run's total: 0 MiB tracked where the tree held 23, 2026-12-22).
-tracked=$(git ls-files -z | du -ck --files0-from=- 2>/dev/null | tail -n 1 | cut -f1)
-untracked=$(git ls-files -z -o --exclude-standard | du -ck --files0-from=- 2>/dev/null | tail -n 1 | cut -f1)
+tracked=$(git ls-files -z | du -ck --apparent-size --files0-from=- 2>/dev/null | tail -n 1 | cut -f1)
+untracked=$(git ls-files -z -o --exclude-standard | du -ck --apparent-size --files0-from=- 2>/dev/null | tail -n 1 | cut -f1)
 carried=$(kib .whl .snap .vendor)
 total=$(( tracked + ${untracked:-0} + carried ))
 echo "device carry: $(( total / 1024 )) MiB of 64 (tracked $(( tracked / 1024 )), untracked" \
