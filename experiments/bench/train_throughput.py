@@ -241,6 +241,10 @@ def main():
                 print(json.dumps(row), flush=True)
                 results["update_only"].append(row)
                 dump(results, args.out)
+            # Free this row's replay buffer before the next row allocates its own: the pixel
+            # preset's buffer is several GiB, and two alive at once OOM-killed the second row
+            # on the 24-GiB CPU machine (2026-12-25, session 51).
+            del tr, ts, const
 
     if args.no_iteration:
         return
