@@ -121,7 +121,7 @@ class Agent:
         def enc(param_rows: int = 0):
             return networks.make_encoder(obs_kind, H, net_cfg.feature_dim, state_keys, dt,
                                          net_cfg.view_towers, param_rows, net_cfg.conv_padding,
-                                         net_cfg.pad_input_channels)
+                                         net_cfg.pad_input_channels, net_cfg.vmapped_convs)
 
         if net_cfg.encoder_sharing not in networks.ENCODER_SHARING:
             raise ValueError(f"network.encoder_sharing must be one of {networks.ENCODER_SHARING}, "

@@ -99,6 +99,15 @@ class NetworkConfig:
     the loop towers, cuDNN ran `nhwcAddPaddingKernel` (30 launches, 1.1 ms an update) and XLA a
     1.3-ms pad fusion (experiments/results/h200_pixel_towers_2026-12-25); this is the
     candidate for the first and perhaps the second. Not timed yet."""
+    vmapped_convs: Literal["grouped", "loop"] = "grouped"
+    """Pixel encoder: how its convolutions run when the network is vmapped with its parameters,
+    as the seeds of a ``--vmap-seeds`` grid are. "grouped": JAX's own batching, one grouped
+    convolution over the members (``feature_group_count`` = seeds), the form the camera-vmapped
+    towers showed slow on cuDNN (69.1 against 97.5 updates/s, H200,
+    experiments/results/h200_pixel_towers_2026-12-25). "loop": one ordinary convolution per
+    member (``ac3_jax.member_conv``), the same values and gradients (tests/test_member_conv.py).
+    Without a vmap both are the plain convolution. Not timed yet: "grouped" stays the default
+    until the GPU times a 3-seed pixel update both ways (experiments/device/pixel_seeds.sh)."""
     encoder_sharing: Literal["separate", "critic", "joint"] = "separate"
     """AC3 only (chunk-wise BC has one network and trains its own encoder). "separate": actor,
     each critic and each target critic own an encoder (5 encoders). "critic": one encoder,
@@ -411,6 +420,8 @@ def validate(cfg: TrainConfig, task_names: tuple[str, ...] | None = None) -> Non
          f"network.view_towers={cfg.network.view_towers!r}; allowed: 'vmap', 'loop'")
     need(cfg.network.conv_padding in ("same", "symmetric"),
          f"network.conv_padding={cfg.network.conv_padding!r}; allowed: 'same', 'symmetric'")
+    need(cfg.network.vmapped_convs in ("grouped", "loop"),
+         f"network.vmapped_convs={cfg.network.vmapped_convs!r}; allowed: 'grouped', 'loop'")
     need(cfg.network.pad_input_channels >= 0,
          f"network.pad_input_channels={cfg.network.pad_input_channels} must be >= 0 (0: off)")
     need(cfg.network.pad_input_channels == 0 or cfg.network.view_towers == "loop",

@@ -19,6 +19,9 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+from jax import lax
+
+from ac3_jax import member_conv
 
 Obs = dict[str, jax.Array]
 
@@ -228,6 +231,7 @@ class PixelEncoder(nn.Module):
     view_towers: str = "loop"
     conv_padding: str = "same"
     pad_input_channels: int = 0
+    vmapped_convs: str = "grouped"
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
@@ -243,11 +247,12 @@ class PixelEncoder(nn.Module):
         if self.pad_input_channels < 0 or (self.pad_input_channels and self.view_towers != "loop"):
             raise ValueError(f"network.pad_input_channels={self.pad_input_channels} must be >= 0, and > 0 "
                              f"needs network.view_towers='loop' (got {self.view_towers!r})")
+        conv_fn = vmapped_conv_fn(self.vmapped_convs)
         if self.view_towers == "vmap":
-            towers = _ViewTowers(self.channels, self.view_dim, self.dtype, padding, name="views")
+            towers = _ViewTowers(self.channels, self.view_dim, self.dtype, padding, conv_fn, name="views")
         elif self.view_towers == "loop":
             towers = _ViewTowersLoop(self.channels, self.view_dim, self.dtype, padding,
-                                     self.pad_input_channels, name="views")
+                                     self.pad_input_channels, conv_fn, name="views")
         else:
             raise ValueError(f"network.view_towers must be one of ('vmap', 'loop'), got {self.view_towers!r}")
         views = towers(x)  # [B, cams, view_dim]
@@ -259,6 +264,15 @@ class PixelEncoder(nn.Module):
 
 
 CONV_PADDINGS = ("same", "symmetric")
+
+
+def vmapped_conv_fn(kind: str):
+    """The convolution the towers' ``nn.Conv`` layers call (``network.vmapped_convs``)."""
+    if kind == "grouped":
+        return lax.conv_general_dilated
+    if kind == "loop":
+        return member_conv.conv_general_dilated
+    raise ValueError(f"network.vmapped_convs must be one of {member_conv.VMAPPED_CONVS}, got {kind!r}")
 
 
 def conv_padding(kind: str):
@@ -280,11 +294,13 @@ class _ViewTower(nn.Module):
     view_dim: int
     dtype: Dtype = jnp.float32
     padding: Any = "SAME"
+    conv_fn: Any = lax.conv_general_dilated
 
     @nn.compact
     def __call__(self, v: jax.Array) -> jax.Array:  # [B, H, W, ch]
         for i, ch in enumerate(self.channels):
-            v = nn.Conv(ch, (3, 3), strides=(2, 2), padding=self.padding, dtype=self.dtype, name=f"conv{i}")(v)
+            v = nn.Conv(ch, (3, 3), strides=(2, 2), padding=self.padding, dtype=self.dtype,
+                        conv_general_dilated=self.conv_fn, name=f"conv{i}")(v)
             v = nn.LayerNorm(dtype=self.dtype, name=f"conv{i}_ln")(v)
             v = nn.silu(v)
         v = v.reshape((v.shape[0], -1))
@@ -324,6 +340,7 @@ class _ViewTowersLoop(nn.Module):
     # > 0: the first conv sees its input channels zero-padded to a multiple of this, its kernel
     # likewise (network.pad_input_channels); the parameters keep the unpadded shape.
     pad_input_channels: int = 0
+    conv_fn: Any = lax.conv_general_dilated
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # [B, cams, H, W, ch]
@@ -355,7 +372,8 @@ class _ViewTowersLoop(nn.Module):
         for c in range(cams):
             v = x[:, c]
             for i, ch in enumerate(self.channels):
-                conv = nn.Conv(ch, (3, 3), strides=(2, 2), padding=self.padding, dtype=self.dtype)
+                conv = nn.Conv(ch, (3, 3), strides=(2, 2), padding=self.padding, dtype=self.dtype,
+                               conv_general_dilated=self.conv_fn)
                 v = apply(conv, f"conv{i}", (3, 3, v.shape[-1], ch), c, v, pad0 if i == 0 else 0)
                 v = nn.silu(apply(nn.LayerNorm(dtype=self.dtype), f"conv{i}_ln", None, c, v))
             v = v.reshape((v.shape[0], -1))
@@ -380,7 +398,8 @@ ENCODER_SHARING = ("separate", "critic", "joint")
 
 def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[str],
                  dtype: Dtype = jnp.float32, view_towers: str = "loop", param_rows: int = 0,
-                 conv_padding: str = "same", pad_input_channels: int = 0) -> nn.Module:
+                 conv_padding: str = "same", pad_input_channels: int = 0,
+                 vmapped_convs: str = "grouped") -> nn.Module:
     """``param_rows`` > 0 (``rows_limited``): state encoders only."""
     if kind == "state":
         return StateEncoder(hidden=hidden, feature_dim=feature_dim, keys=tuple(state_keys), dtype=dtype,
@@ -390,7 +409,8 @@ def make_encoder(kind: str, hidden: int, feature_dim: int, state_keys: Sequence[
                          "(network.encoder_sharing 'critic' or 'joint')")
     if kind == "pixels":
         return PixelEncoder(hidden=hidden, feature_dim=feature_dim, dtype=dtype, view_towers=view_towers,
-                            conv_padding=conv_padding, pad_input_channels=pad_input_channels)
+                            conv_padding=conv_padding, pad_input_channels=pad_input_channels,
+                            vmapped_convs=vmapped_convs)
     raise ValueError(f"encoder kind must be one of ('state', 'pixels'), got {kind!r}")
 
 

@@ -125,6 +125,9 @@ def test_conv_padding_and_channel_pad_variants_parse_and_bad_values_are_refused(
     assert parse_variant("bfloat16:fused:network.pad_input_channels=16")[2]["network"] == {"pad_input_channels": 16}
     with pytest.raises(SystemExit, match=r"network.pad_input_channels='12'.*allowed: 0, 8, 16"):
         parse_variant("bfloat16:fused:network.pad_input_channels=12")
+    assert parse_variant("bfloat16:fused:network.vmapped_convs=loop")[2]["network"] == {"vmapped_convs": "loop"}
+    with pytest.raises(SystemExit, match=r"network.vmapped_convs='seed'.*allowed: grouped, loop"):
+        parse_variant("bfloat16:fused:network.vmapped_convs=seed")
 
 
 def test_side_streams_variant_parses():

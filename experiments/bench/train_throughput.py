@@ -113,6 +113,7 @@ VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_j
                    "network.ln_impl": ("flax", "custom", "gemm"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic", "joint"),
                    "network.conv_padding": ("same", "symmetric"), "network.pad_input_channels": ("0", "8", "16"),
+                   "network.vmapped_convs": ("grouped", "loop"),  # matters with --vmap-seeds > 1
                    # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)
                    "pallas.rows": ("16", "32", "64"), "pallas.cols": ("16", "32", "64", "128"),
                    "pallas.warps": ("1", "2", "4", "8")}
@@ -176,6 +177,10 @@ def main():
                     help="skip the collect-only iteration (one compile less)")
     ap.add_argument("--goal-epochs", type=int, default=0,
                     help="> 0: goal-net pre-training of 1 resample x this many epochs (faster set-up)")
+    ap.add_argument("--buffer-size", type=int, default=0,
+                    help="> 0: the online replay buffer's size instead of the preset's (the update "
+                         "samples demos from an empty buffer, but its arrays are allocated: 3 seeds of "
+                         "paper_pixels' 200k frames would hold 38 GB)")
     ap.add_argument("--env-options", default="{}", help="JSON dict for envs.make")
     ap.add_argument("--dump-hlo", default="", help="folder for each update scan's optimised HLO text")
     ap.add_argument("--profile", default="",
@@ -188,6 +193,8 @@ def main():
     # C = 4: the unrolled 16-step GRUs were most of the CPU tests' compile time
     small = (dict(network=NetworkConfig(32, 32, 32, 16), agent=AgentConfig(batch_size=16, chunk_len=4, nstep=2))
              if args.small else {})
+    if args.buffer_size > 0:
+        small["buffer_size"] = args.buffer_size
     variants = [] if args.no_update_only else [parse_variant(v) for v in args.variants]
     if args.no_update_only and args.no_iteration:
         ap.error("--no-update-only with --no-iteration leaves nothing to time")
@@ -235,7 +242,7 @@ def main():
                           if cfg.network.gru_impl == "pallas" else {}), "flat_optimizer": cfg.agent.flat_optimizer,
                        "obs": cfg.obs, "view_towers": cfg.network.view_towers,
                        "conv_padding": cfg.network.conv_padding, "pad_input_channels": cfg.network.pad_input_channels,
-                       "encoder_sharing": cfg.network.encoder_sharing,
+                       "encoder_sharing": cfg.network.encoder_sharing, "vmapped_convs": cfg.network.vmapped_convs,
                        "vmapped_seeds": S, "chunk_len": cfg.agent.chunk_len, "hidden": cfg.network.hidden,
                        "gru": cfg.network.gru, **r, "grad_samples_per_s": r["updates_per_s"] * bs * S}
                 print(json.dumps(row), flush=True)
