@@ -12,14 +12,17 @@
 # Buffer 24,000 frames per seed (the pixel grids' --set buffer_size): the update samples demos
 # from an empty online buffer, but 3 × 200k frames would hold 38 GB.
 # Usage (on the device, after the PREFIX line): experiments/device/pixel_seeds.sh
-# (AC3_T = this step's timeout in s, default 300; needs demos/saucepan_to_hob-2e435d9a.npz)
+# (AC3_T = the 3-seed step's timeout in s, default 300; needs demos/saucepan_to_hob-2e435d9a.npz).
+# A dry run on the CPU (compiles the same programs at a tiny batch, ≈ 5 min on 2 cores; checked 2026-12-25):
+#   OUT=/tmp/ps AC3_BS=8 AC3_UPDATES=2 AC3_REPEATS=1 PATH=.venv/bin:$PATH bash experiments/device/pixel_seeds.sh
 set -u
 : "${OUT:?OUT must name the folder whose files come back}"
 export PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
 j="bfloat16:fused:network.encoder_sharing=joint"
-common=(--preset paper_pixels --env-options '{"image_size": 84, "obs": "pixels"}' --batch-sizes 256
-        --no-iteration --updates 20 --repeats 2 --buffer-size 24000)
+common=(--preset paper_pixels --env-options '{"image_size": 84, "obs": "pixels"}'
+        --batch-sizes "${AC3_BS:-256}" --no-iteration --updates "${AC3_UPDATES:-20}"
+        --repeats "${AC3_REPEATS:-2}" --buffer-size 24000)
 timeout "${AC3_T:-300}" python3 experiments/bench/train_throughput.py "${common[@]}" --vmap-seeds 3 \
   --variants "$j" "$j,network.vmapped_convs=loop" --out "$OUT/train_throughput_pixel_seeds.json"
 echo "3 seeds rc=$?"
