@@ -25,7 +25,7 @@ import jax
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from ac3_jax import networks  # noqa: E402
+from ac3_jax import member_conv, networks  # noqa: E402
 from ac3_jax.config import AgentConfig, NetworkConfig, RewardConfig, load_preset  # noqa: E402
 from ac3_jax.multiseed import stack, unstack  # noqa: E402
 from ac3_jax.train import DemoArrays, Trainer  # noqa: E402
@@ -113,7 +113,7 @@ VARIANT_OPTIONS = {"agent.flat_optimizer": ("true", "false"), "agent.target_in_j
                    "network.ln_impl": ("flax", "custom", "gemm"),
                    "network.view_towers": ("vmap", "loop"), "network.encoder_sharing": ("separate", "critic", "joint"),
                    "network.conv_padding": ("same", "symmetric"), "network.pad_input_channels": ("0", "8", "16"),
-                   "network.vmapped_convs": ("grouped", "loop"),  # matters with --vmap-seeds > 1
+                   "network.vmapped_convs": member_conv.VMAPPED_CONVS,  # matters with --vmap-seeds > 1
                    # the Pallas GRU's tile (ac3_jax/gru_pallas.py; defaults 32 x 64, 4 warps)
                    "pallas.rows": ("16", "32", "64"), "pallas.cols": ("16", "32", "64", "128"),
                    "pallas.warps": ("1", "2", "4", "8")}
